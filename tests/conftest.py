@@ -1,0 +1,67 @@
+"""Shared test helpers: tiny synthetic datasets written through the real writer."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+TESTS_DIR = Path(__file__).parent
+sys.path.insert(0, str(TESTS_DIR))  # so spawned workers and subprocesses can import toy_stages
+
+from njf_data.capture import CameraInfo, EpisodeWriter  # noqa: E402
+from njf_data.dataset import CameraSpec, CommandChannel, Dataset, EpisodeSpec, Manifest, RobotSpec, \
+    episode_file  # noqa: E402
+
+
+def camera_infos(n: int = 2, width: int = 32, height: int = 24) -> list[CameraInfo]:
+    K = np.array([[30.0, 0.0, (width - 1) / 2], [0.0, 30.0, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return [CameraInfo(f"cam{i:02d}", width, height, K, np.zeros(5)) for i in range(n)]
+
+
+def random_images(rng: np.random.Generator, cameras: list[CameraInfo]) -> dict:
+    return {c.camera_id: (rng.integers(0, 256, (c.height, c.width, 3), dtype=np.uint8),
+                          rng.integers(0, 65536, (c.height, c.width), dtype=np.uint16)) for c in cameras}
+
+
+def write_episode(path: Path, cameras: list[CameraInfo], observations: int, seed: int = 0,
+                  episode_id: str = "episode-0000", writer_class: type = EpisodeWriter,
+                  **writer_options) -> list[tuple]:
+    """Write an episode of random frames; return what was written, per observation."""
+    rng = np.random.default_rng(seed)
+    written = []
+    with writer_class(path, episode_id=episode_id, phase="robot", command_names=["shoulder", "elbow"],
+                      cameras=cameras, **writer_options) as writer:
+        for t in range(observations):
+            images = random_images(rng, cameras)
+            command = rng.uniform(-1, 1, 2)
+            writer.write_observation(1_000_000_000 + t * 500_000_000, command, images)
+            written.append((command, images))
+    return written
+
+
+def make_manifest(cameras: list[CameraInfo], episodes: int, observations: int) -> Manifest:
+    return Manifest(
+        name="synthetic",
+        robot=RobotSpec("toy-arm", "sim", (CommandChannel("shoulder", "rad", -1.0, 1.0),
+                                            CommandChannel("elbow", "rad", -1.0, 1.0))),
+        cameras=tuple(CameraSpec(c.camera_id, c.width, c.height) for c in cameras),
+        episodes=tuple(EpisodeSpec(f"episode-{i:04d}", episode_file(i), "robot", observations)
+                       for i in range(episodes)),
+        provenance={"created_by": "njf tests"},
+    )
+
+
+def make_dataset(root: Path, episodes: int = 1, observations: int = 3, n_cameras: int = 2) -> Dataset:
+    cameras = camera_infos(n_cameras)
+    dataset = Dataset.create(root, make_manifest(cameras, episodes, observations))
+    for i, episode in enumerate(dataset.manifest.episodes):
+        write_episode(dataset.path(episode.file), cameras, observations, seed=i, episode_id=episode.id)
+    return dataset
+
+
+@pytest.fixture
+def dataset(tmp_path: Path) -> Dataset:
+    return make_dataset(tmp_path / "ds")
