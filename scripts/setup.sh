@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Set up njf on a fresh Debian/Ubuntu machine: system libraries, a virtual environment in
+# .venv, the CPU build of torch, then njf itself (editable, with the dev extra).
+# Safe to rerun: each step only adds what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+
+# open3d needs libusb at import time; MuJoCo renders headless through EGL, which its wheel brings.
+if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then
+    as_root apt-get update -qq
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+fi
+
+if [ ! -x .venv/bin/python ]; then
+    python3 -m venv .venv
+fi
+
+# torch first, pinned: an unpinned torch resolves to a multi-GB CUDA build.
+.venv/bin/pip install -q torch==2.13.0
+.venv/bin/pip install -q -e '.[dev]'
