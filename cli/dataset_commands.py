@@ -8,6 +8,7 @@ import click
 from rich.table import Table
 
 from njf_cli.common import AppContext, dataset_argument, json_option, print_json
+from njf_data import pipeline  # noqa: F401 - registers the pipeline's stages for `njf status`
 from njf_data.dataset import Dataset
 from njf_data.errors import NjfError
 from njf_data.stages import dataset_status

@@ -29,7 +29,8 @@ def outputs(dataset: Dataset) -> dict[str, bytes]:
 
 
 def states(dataset: Dataset) -> dict[str, str]:
-    return {s.name: s.state for s in dataset_status(dataset)}
+    """States of the toy stages (other registered stages are not under test here)."""
+    return {s.name: s.state for s in dataset_status(dataset) if s.name in ("square", "total")}
 
 
 def computed(log: Path) -> list[str]:
@@ -188,3 +189,19 @@ def test_corrupt_record_shows_as_stale_and_is_recomputed(dataset: Dataset) -> No
     status = {s.name: s for s in dataset_status(dataset)}
     assert status["square"].state == "stale" and "unreadable" in status["square"].reason
     assert run_stage(dataset, SQUARE, PARAMS).computed == 10
+
+
+def test_plain_progress_lines_when_not_a_terminal(dataset: Dataset) -> None:
+    import io
+
+    from njf_data.progress import PlainProgress
+
+    stream = io.StringIO()
+    run_stage(dataset, SQUARE, PARAMS, progress=PlainProgress(stream, every_s=0.0))
+    lines = stream.getvalue().splitlines()
+    assert lines[0].startswith("square: 0/10 units") and lines[0].endswith("(starting)")
+    assert lines[-1].startswith("square: 10/10 units") and lines[-1].endswith("(finished)")
+    assert len(lines) == 12 and all("units/s" in line for line in lines)
+    stream = io.StringIO()
+    run_stage(dataset, SQUARE, PARAMS, progress=PlainProgress(stream))
+    assert "resuming, 10 already done" in stream.getvalue()

@@ -1,0 +1,9 @@
+"""The pipeline's stages, registered in pipeline order.
+
+Importing this module makes every njf_data stage known to the runner, so `njf status`
+lists them all, run or not. Each stage module registers itself; add new ones here.
+"""
+
+from njf_data.capture.stage import CAPTURE
+
+STAGES = (CAPTURE,)
