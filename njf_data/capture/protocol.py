@@ -28,8 +28,8 @@ class EpisodeObserver(Protocol):
     def observed(self, index: int, command: np.ndarray) -> None:
         """Called right after observation ``index`` was captured, the robot still at rest."""
 
-    def finish(self, output: Callable[[str], Path]) -> Mapping:
-        """Write what was gathered through ``output(dataset_relative_path)``; return a small summary."""
+    def finish(self) -> Mapping:
+        """Write what is still pending; return a small summary for the stage record."""
 
 
 class CaptureDriver(ABC):
@@ -75,8 +75,12 @@ class CaptureDriver(ABC):
         """Put the calibration board in its ``index``-th pose (a real rig asks a person to)."""
         raise NotImplementedError(f"{type(self).__name__} cannot record a calibration session")
 
-    def observer(self, episode_id: str, phase: str) -> EpisodeObserver | None:
-        """An observer for the episode about to be recorded, or None (real rigs)."""
+    def observer(self, episode_id: str, phase: str, output: Callable[[str], Path]) -> EpisodeObserver | None:
+        """An observer for the episode about to be recorded, or None (real rigs).
+
+        It writes its files through ``output(dataset_relative_path)``, which gives a path in
+        the unit's staging folder, so they are committed with the episode.
+        """
         return None
 
     def close(self) -> None:

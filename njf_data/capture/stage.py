@@ -64,7 +64,7 @@ def compute_capture_unit(ctx: UnitContext) -> dict:
         calibration = ctx.unit == CALIBRATION_UNIT
         phase = "calibration" if calibration else "robot"
         path = CALIBRATION_FILE if calibration else episode_file(int(ctx.unit.split("-")[1]))
-        observer = driver.observer(ctx.unit, phase)
+        observer = driver.observer(ctx.unit, phase, ctx.output)
         names = [c.name for c in driver.channels()]
         with EpisodeWriter(ctx.output(path), episode_id=ctx.unit, phase=phase, command_names=names,
                            cameras=driver.cameras(), png_compression=params.get("png_compression", 1)) as writer:
@@ -74,7 +74,7 @@ def compute_capture_unit(ctx: UnitContext) -> dict:
                 record_robot_episode(driver, writer, np.random.default_rng(seed), params["steps"],
                                      params["delta_fraction"], observer)
             observations = writer.observations
-        info = dict(observer.finish(ctx.output)) if observer is not None else {}
+        info = dict(observer.finish()) if observer is not None else {}
     finally:
         driver.close()
     return {"observations": observations, **info}
