@@ -16,6 +16,12 @@ class AppContext:
     """Built by the root group and passed to every command."""
 
     debug: bool = False
+    argv: tuple[str, ...] = ()
+
+    @property
+    def command_line(self) -> str:
+        """The command as the user typed it, for provenance."""
+        return " ".join(("njf",) + self.argv)
 
     @property
     def console(self) -> Console:

@@ -12,7 +12,7 @@ import traceback
 
 import click
 
-from njf_cli import dataset_commands
+from njf_cli import capture_commands, dataset_commands
 from njf_cli.common import AppContext
 from njf_data import __version__
 from njf_data.errors import NjfError
@@ -30,10 +30,11 @@ def cli(ctx: click.Context, debug: bool) -> None:
     Every command works on a dataset directory (see docs/format.md); run the stages in
     order and check where a dataset stands with `njf status DATASET`.
     """
-    ctx.obj = AppContext(debug=debug)
+    ctx.ensure_object(AppContext).debug = debug
 
 
 dataset_commands.register(cli)
+capture_commands.register(cli)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
     try:
-        code = cli.main(args=args, prog_name="njf", standalone_mode=False)
+        code = cli.main(args=args, prog_name="njf", standalone_mode=False, obj=AppContext(argv=tuple(args)))
     except click.exceptions.Abort:
         click.echo("njf: aborted", err=True)
         sys.exit(130)

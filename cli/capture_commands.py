@@ -1,0 +1,97 @@
+"""`njf capture sim` and `njf sim robots`: synthetic captures from the bundled MuJoCo sim."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from njf_cli.common import AppContext, dataset_argument, json_option, print_json, stage_options
+from njf_data.capture.stage import run_capture
+from njf_data.progress import make_progress
+
+SIM_DRIVER = "njf_data.sim.driver:SimDriver"
+
+
+@click.group()
+def capture() -> None:
+    """Record multi-camera RGB-D captures of a robot executing random commands."""
+
+
+@capture.command("sim")
+@dataset_argument
+@click.option("--robot", help="A bundled robot (see `njf sim robots`).")
+@click.option("--mjcf", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Any MuJoCo MJCF model instead: its actuated joints become the command channels.")
+@click.option("--cameras", type=click.IntRange(1, 64), default=12, help="Cameras on the hemisphere rig.")
+@click.option("--episodes", type=click.IntRange(min=1), default=10, help="Robot episodes to record.")
+@click.option("--steps", type=click.IntRange(min=1), default=20, help="Random command changes per episode.")
+@click.option("--width", type=click.IntRange(8, 1920), default=640, help="Image width, pixels.")
+@click.option("--height", type=click.IntRange(6, 1440), default=480, help="Image height, pixels.")
+@click.option("--seed", type=int, default=0, help="Seed of every random choice; the same seed gives the same bytes.")
+@click.option("--calibration-views", type=click.IntRange(min=0), default=10,
+              help="Board poses in the calibration session (0: none).")
+@click.option("--delta-fraction", type=click.FloatRange(0, 1, min_open=True), default=0.1,
+              help="Bound of each random command change, as a fraction of the channel's safe range.")
+@click.option("--depth-noise/--no-depth-noise", default=True, help="RealSense D415-like noise on captured depth.")
+@click.option("--jacobian-every", type=click.IntRange(min=0), default=1,
+              help="Record ground-truth marker Jacobians every N steps (0: never).")
+@stage_options
+@json_option
+@click.pass_obj
+def capture_sim(app: AppContext, dataset: Path, robot: str | None, mjcf: Path | None, cameras: int, episodes: int,
+                steps: int, width: int, height: int, seed: int, calibration_views: int, delta_fraction: float,
+                depth_noise: bool, jacobian_every: int, force: bool, workers: int, quiet: bool,
+                as_json: bool) -> None:
+    """Capture DATASET from the bundled sim, with ground truth for evaluating every later stage."""
+    if (robot is None) == (mjcf is None):
+        raise click.UsageError("give exactly one of --robot NAME and --mjcf PATH")
+    from njf_data.sim.driver import sim_driver_options  # imports MuJoCo; only this command needs it
+
+    options = sim_driver_options(robot, str(mjcf) if mjcf else None, cameras=cameras, width=width, height=height,
+                                 depth_noise=depth_noise, jacobian_every=jacobian_every)
+    params = {"driver": SIM_DRIVER, "driver_options": options, "episodes": episodes, "steps": steps, "seed": seed,
+              "calibration_views": calibration_views, "delta_fraction": delta_fraction}
+    result_dataset, result = run_capture(dataset, params, command_line=app.command_line, force=force,
+                                         workers=workers, progress=make_progress(quiet or as_json))
+    summary = {"dataset": str(result_dataset.root), **result.to_json()}
+    if as_json:
+        print_json(summary)
+    else:
+        app.console.print(f"captured {result.computed} recordings ({result.skipped} already done) into "
+                          f"{result_dataset.root} in {result.seconds:.1f}s")
+
+
+@click.group()
+def sim() -> None:
+    """The bundled MuJoCo sim."""
+
+
+@sim.command("robots")
+@json_option
+@click.pass_obj
+def sim_robots(app: AppContext, as_json: bool) -> None:
+    """List the bundled robots with their command channels and safe ranges."""
+    from njf_data.sim.model import list_bundled_robots, robot_info
+
+    robots = []
+    for name in list_bundled_robots():
+        info = robot_info(name)
+        robots.append({"name": name, "commands": [
+            {"name": n, "unit": "rad" if kind == "hinge" else "m", "safe_min": lo, "safe_max": hi, "drive": drive}
+            for n, kind, lo, hi, drive in zip(info["command_names"], info["joint_types"], info["command_low"],
+                                               info["command_high"], info["drives"])]})
+    if as_json:
+        print_json(robots)
+        return
+    for robot in robots:
+        table = Table("command", "unit", "safe min", "safe max", "drive", title=robot["name"])
+        for c in robot["commands"]:
+            table.add_row(c["name"], c["unit"], f"{c['safe_min']:.4g}", f"{c['safe_max']:.4g}", c["drive"])
+        app.console.print(table)
+
+
+def register(group: click.Group) -> None:
+    group.add_command(capture)
+    group.add_command(sim)
