@@ -86,12 +86,14 @@ class Stage:
     ``list_units(dataset, params)`` names the units in order; ``compute_unit(ctx)``
     produces one unit and may return a small JSON-able dict kept in the record (counts,
     errors). Both must be module-level functions so worker processes can import them.
+    ``inputs`` names the stages it reads, or is a function of the parameters when that
+    depends on them (a flow source that is an estimator's output or the ground truth).
     ``command`` is how a user runs the stage, used in messages.
     """
 
     name: str
     version: int
-    inputs: tuple[str, ...]
+    inputs: tuple[str, ...] | Callable[[Mapping[str, Any]], Sequence[str]]
     list_units: UnitLister
     compute_unit: UnitFunction
     description: str = ""
@@ -100,6 +102,9 @@ class Stage:
     @property
     def run_command(self) -> str:
         return self.command or f"njf {self.name}"
+
+    def input_names(self, params: Mapping[str, Any]) -> tuple[str, ...]:
+        return tuple(self.inputs(params)) if callable(self.inputs) else tuple(self.inputs)
 
 
 _REGISTRY: dict[str, Stage] = {}
@@ -284,10 +289,10 @@ class RunResult:
         return dict(self.__dict__)
 
 
-def _input_keys(dataset: Dataset, stage: Stage) -> dict[str, str]:
+def _input_keys(dataset: Dataset, stage: Stage, params: Mapping[str, Any]) -> dict[str, str]:
     statuses = {s.name: s for s in dataset_status(dataset)}
     keys = {}
-    for name in stage.inputs:
+    for name in stage.input_names(params):
         upstream = statuses.get(name, StageStatus(name, "missing"))
         command = _REGISTRY[name].run_command if name in _REGISTRY else f"njf {name}"
         if upstream.state == "missing":
@@ -365,7 +370,7 @@ def run_stage(
         raise StageError(f"--workers must be at least 1, got {workers}")
     started = time.perf_counter()
     with _StageLock(dataset, stage.name):
-        input_keys = _input_keys(dataset, stage)
+        input_keys = _input_keys(dataset, stage, params)
         key = stage_key(stage, params, input_keys)
         units = list(stage.list_units(dataset, params))
         if len(set(units)) != len(units):

@@ -205,3 +205,15 @@ def test_plain_progress_lines_when_not_a_terminal(dataset: Dataset) -> None:
     stream = io.StringIO()
     run_stage(dataset, SQUARE, PARAMS, progress=PlainProgress(stream))
     assert "resuming, 10 already done" in stream.getvalue()
+
+
+def test_inputs_can_depend_on_parameters(dataset: Dataset) -> None:
+    def inputs(params):
+        return ("square",) if params["use_square"] else ()
+
+    pick = Stage("pick", 1, inputs, TOTAL.list_units, TOTAL.compute_unit)
+    with pytest.raises(StageError, match="needs stage 'square'"):
+        run_stage(dataset, pick, {"use_square": True})
+    run_stage(dataset, SQUARE, PARAMS)
+    run_stage(dataset, pick, {"use_square": True})
+    assert read_record(dataset, "pick").inputs == {"square": read_record(dataset, "square").key}
