@@ -5,5 +5,6 @@ lists them all, run or not. Each stage module registers itself; add new ones her
 """
 
 from njf_data.capture.stage import CAPTURE
+from njf_data.shards.stage import SHARD, SHARD_INDEX
 
-STAGES = (CAPTURE,)
+STAGES = (CAPTURE, SHARD, SHARD_INDEX)

@@ -1,0 +1,153 @@
+"""Reading a shard set: a streaming torch IterableDataset, and random access by (episode, step).
+
+Use it without the rest of njf::
+
+    from torch.utils.data import DataLoader
+    from njf_data.shards import ShardDataset
+
+    train = ShardDataset("DATASET/shards", split="train", shuffle_buffer=64, seed=0)
+    for batch in DataLoader(train, batch_size=4, num_workers=2):
+        print(batch["rgb"].shape)            # (4, C, H, W, 3) uint8
+
+Tensors per sample (C cameras, H x W, n commands): ``rgb`` uint8 (C, H, W, 3); ``depth``
+float32 (C, H, W) metres, 0 = invalid; ``flow`` float32 (C, H, W, 2) pixels t -> t+1, NaN =
+unknown; ``mask`` bool (C, H, W); ``K`` float32 (C, 3, 3); ``world_from_camera`` float32
+(C, 4, 4); ``command``, ``delta`` float32 (n,) normalised; ``episode`` str; ``step`` int.
+
+Shards are split across DDP ranks and DataLoader workers so that every sample is seen
+exactly once per epoch: whole shards round-robin when there are at least as many shards as
+readers, otherwise every reader scans every shard and keeps every k-th sample. Memory is
+bounded by the shuffle buffer, whatever the dataset's size.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from njf_data.jsonio import read_json
+from njf_data.shards.sample import TrainingTuple
+from njf_data.shards.tar import ShardError, read_sample_at, read_shard, verify_shard
+
+INDEX_NAME = "index.json"
+INDEX_SCHEMA = "shard-index.schema.json"
+
+
+def to_tensors(sample: TrainingTuple) -> dict:
+    """A decoded sample as the documented tensors."""
+    return {"rgb": torch.from_numpy(sample.rgb), "depth": torch.from_numpy(sample.depth),
+            "flow": torch.from_numpy(sample.flow), "mask": torch.from_numpy(sample.mask),
+            "K": torch.from_numpy(sample.K.astype(np.float32)),
+            "world_from_camera": torch.from_numpy(sample.world_from_camera.astype(np.float32)),
+            "command": torch.from_numpy(sample.command.astype(np.float32)),
+            "delta": torch.from_numpy(sample.delta.astype(np.float32)),
+            "episode": sample.episode, "step": sample.step}
+
+
+@dataclass(frozen=True)
+class ShardIndex:
+    """``shards/index.json``, validated, with the folder it lives in."""
+
+    folder: Path
+    index: dict
+
+    @classmethod
+    def open(cls, folder: Path | str) -> ShardIndex:
+        folder = Path(folder)
+        return cls(folder, read_json(folder / INDEX_NAME, INDEX_SCHEMA))
+
+    def shards(self, split: str) -> list[dict]:
+        if split not in ("train", "test"):
+            raise ShardError(f"split must be 'train' or 'test', not {split!r}")
+        return [s for s in self.index["shards"] if s["split"] == split]
+
+    def read(self, episode: str, step: int, verify: bool = False) -> TrainingTuple:
+        """Random access to one sample (for evaluation)."""
+        for entry in self.index["samples"]:
+            if entry["episode"] == episode and entry["step"] == step:
+                shard = self.index["shards"][entry["shard"]]
+                path = self.folder / shard["file"]
+                if verify:
+                    verify_shard(path, shard["sha256"], shard["bytes"])
+                return read_sample_at(path, entry["offset"])
+        raise ShardError(f"{self.folder / INDEX_NAME} has no sample for episode {episode!r} step {step}")
+
+
+def _reader_slot(rank: int | None, world_size: int | None) -> tuple[int, int]:
+    """(this reader's slot, number of readers) over DDP ranks x DataLoader workers."""
+    if rank is None or world_size is None:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            rank, world_size = torch.distributed.get_rank(), torch.distributed.get_world_size()
+        else:
+            rank, world_size = 0, 1
+    worker = get_worker_info()
+    worker_id, workers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
+    return rank * workers + worker_id, world_size * workers
+
+
+class ShardDataset(IterableDataset):
+    """Streams one split of a shard set; call :meth:`set_epoch` between epochs to reshuffle."""
+
+    def __init__(self, folder: Path | str, split: str = "train", *, shuffle_buffer: int = 0, seed: int = 0,
+                 verify: bool = True, rank: int | None = None, world_size: int | None = None,
+                 as_tensors: bool = True):
+        self.index = ShardIndex.open(folder)
+        self.split, self.shuffle_buffer, self.seed, self.verify = split, shuffle_buffer, seed, verify
+        self.rank, self.world_size, self.as_tensors = rank, world_size, as_tensors
+        self.epoch = 0
+        self._shards = self.index.shards(split)
+        if not self._shards:
+            raise ShardError(f"{self.index.folder / INDEX_NAME} has no {split} shards")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return sum(s["samples"] for s in self._shards)
+
+    def _my_samples(self) -> Iterator[TrainingTuple]:
+        slot, readers = _reader_slot(self.rank, self.world_size)
+        order = list(range(len(self._shards)))
+        if self.shuffle_buffer:
+            random.Random(f"{self.seed}/{self.epoch}").shuffle(order)  # same order in every reader
+        whole_shards = len(order) >= readers
+        position = 0
+        for n, shard_number in enumerate(order):
+            shard = self._shards[shard_number]
+            if whole_shards and n % readers != slot:
+                continue
+            path = self.index.folder / shard["file"]
+            if self.verify:
+                verify_shard(path, shard["sha256"], shard["bytes"])
+            for sample in read_shard(path, shard["samples"]):
+                if whole_shards or position % readers == slot:
+                    yield sample
+                position += 1
+
+    def __iter__(self) -> Iterator:
+        slot, _ = _reader_slot(self.rank, self.world_size)
+        samples = self._my_samples()
+        if self.shuffle_buffer:
+            samples = _shuffled(samples, self.shuffle_buffer, random.Random(f"{self.seed}/{self.epoch}/{slot}"))
+        for sample in samples:
+            yield to_tensors(sample) if self.as_tensors else sample
+
+
+def _shuffled(samples: Iterator, size: int, rng: random.Random) -> Iterator:
+    """A shuffle buffer of ``size`` samples: memory is bounded by it."""
+    buffer = []
+    for sample in samples:
+        if len(buffer) < size:
+            buffer.append(sample)
+            continue
+        i = rng.randrange(size)
+        yield buffer[i]
+        buffer[i] = sample
+    rng.shuffle(buffer)
+    yield from buffer

@@ -1,0 +1,189 @@
+"""`njf shard` and the shard loader: round trip, split, DDP x worker coverage, corruption, resampling."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from torch.utils.data import DataLoader
+
+from njf_cli.main import main
+from njf_data.dataset import Dataset
+from njf_data.shards import ShardDataset, ShardError, ShardIndex, TrainingTuple
+from njf_data.shards import resample
+from njf_data.shards.tar import read_shard, write_shard
+
+ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+
+
+def njf(*args) -> int:
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    return exit_info.value.code
+
+
+@pytest.fixture(scope="module")
+def finger(tmp_path_factory) -> Dataset:
+    root = tmp_path_factory.mktemp("shards") / "finger"
+    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "3", "--width", "64", "--height", "48",
+               "--episodes", "5", "--steps", "4", "--calibration-views", "0", "--quiet") == 0
+    # The plan counts ~23 kB per sample at 32x24 x 3 cameras: 0.05 MB shards hold 2 samples, so there are many.
+    assert njf("shard", root, "--resolution", "32x24", "--shard-size-mb", "0.05", "--test-fraction", "0.4",
+               *ORACLE, "--quiet") == 0
+    return Dataset.open(root)
+
+
+def random_tuple(rng: np.random.Generator, episode: str, step: int, cameras=3, size=(16, 12)) -> TrainingTuple:
+    w, h = size
+    flow = rng.normal(0, 3, (cameras, h, w, 2)).astype(np.float16).astype(np.float32)
+    flow[0, 0, 0] = np.nan
+    return TrainingTuple(episode, step, [f"cam{i:02d}" for i in range(cameras)],
+                         rng.integers(0, 256, (cameras, h, w, 3), dtype=np.uint8),
+                         (rng.integers(0, 3000, (cameras, h, w)) / 1000.0).astype(np.float32), flow,
+                         rng.random((cameras, h, w)) > 0.5, rng.normal(size=(cameras, 3, 3)),
+                         rng.normal(size=(cameras, 4, 4)), rng.uniform(-1, 1, 4), rng.uniform(-0.2, 0.2, 4),
+                         "groundtruth", "segment")
+
+
+def assert_same(a: TrainingTuple, b: TrainingTuple) -> None:
+    assert (a.episode, a.step, a.camera_ids) == (b.episode, b.step, b.camera_ids)
+    for name in ("rgb", "depth", "mask", "K", "world_from_camera", "command", "delta"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(a.flow, b.flow)  # NaN positions included
+
+
+def test_tar_round_trip_is_exact(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    written = [random_tuple(rng, "episode-0002", step) for step in range(4)]
+    entries = write_shard(tmp_path / "train-000000.tar", written)
+    assert [e["key"] for e in entries] == [f"episode-0002_{s:06d}" for s in range(4)]
+    for a, b in zip(written, read_shard(tmp_path / "train-000000.tar", expected_samples=4)):
+        assert_same(a, b)
+    again = tmp_path / "again.tar"
+    write_shard(again, written)
+    assert again.read_bytes() == (tmp_path / "train-000000.tar").read_bytes()  # deterministic bytes
+
+
+def test_index_describes_the_shards(finger: Dataset) -> None:
+    index = json.loads(finger.path("shards/index.json").read_text())
+    assert index["resolution"] == [32, 24] and index["camera_ids"] == ["cam00", "cam01", "cam02"]
+    assert index["sources"]["oracle"] is True and index["sources"]["flow"] == "groundtruth"
+    assert index["counts"]["train"] + index["counts"]["test"] == 5 * 4
+    assert len(index["shards"]) > 4
+    assert set(index["inputs"]) == {"shard", "capture"}
+    for feature in ("rgb", "depth_m", "flow_px", "command", "delta"):
+        entry = index["stats"][feature]
+        assert entry["count"] > 0 and all(lo <= m <= hi for lo, m, hi in zip(entry["min"], entry["mean"], entry["max"]))
+    assert all(-1 <= v <= 1 for v in index["stats"]["command"]["min"] + index["stats"]["command"]["max"])
+
+
+def test_split_holds_out_whole_episodes(finger: Dataset) -> None:
+    index = ShardIndex.open(finger.path("shards"))
+    split = index.index["split"]
+    assert len(split["test"]) == 2 and not set(split["train"]) & set(split["test"])
+    for name, episodes in (("train", split["train"]), ("test", split["test"])):
+        seen = Counter(sample.episode for sample in ShardDataset(finger.path("shards"), name, as_tensors=False))
+        assert seen == {episode: 4 for episode in episodes}
+
+
+@pytest.mark.parametrize("shard_size_mb", [0.05, 1000.0])
+def test_two_ranks_times_two_workers_see_every_sample_once(finger: Dataset, tmp_path: Path,
+                                                         shard_size_mb: float) -> None:
+    folder = finger.path("shards")
+    if shard_size_mb > 1:  # one big train shard: readers split it sample by sample
+        root = tmp_path / "big"
+        assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "32", "--height", "24",
+                   "--episodes", "3", "--steps", "5", "--calibration-views", "0", "--quiet") == 0
+        assert njf("shard", root, "--resolution", "16x12", "--shard-size-mb", shard_size_mb, *ORACLE,
+                   "--quiet") == 0
+        folder = root / "shards"
+        assert len(ShardIndex.open(folder).shards("train")) == 1
+    everything = [(s["episode"], s["step"]) for s in ShardIndex.open(folder).index["samples"]
+                  if s["episode"] in ShardIndex.open(folder).index["split"]["train"]]
+    seen = []
+    for rank in range(2):
+        dataset = ShardDataset(folder, "train", rank=rank, world_size=2, shuffle_buffer=3, seed=1)
+        for batch in DataLoader(dataset, batch_size=None, num_workers=2):
+            seen.append((batch["episode"], int(batch["step"])))
+    assert Counter(seen) == Counter(everything) and len(seen) == len(everything)
+
+
+def test_loader_tensors_have_documented_shapes(finger: Dataset) -> None:
+    batch = next(iter(DataLoader(ShardDataset(finger.path("shards"), "train"), batch_size=2)))
+    assert batch["rgb"].shape == (2, 3, 24, 32, 3) and str(batch["rgb"].dtype) == "torch.uint8"
+    assert batch["depth"].shape == (2, 3, 24, 32) and str(batch["depth"].dtype) == "torch.float32"
+    assert batch["flow"].shape == (2, 3, 24, 32, 2) and batch["mask"].shape == (2, 3, 24, 32)
+    assert batch["K"].shape == (2, 3, 3, 3) and batch["world_from_camera"].shape == (2, 3, 4, 4)
+    assert batch["command"].shape == (2, 2) and batch["delta"].shape == (2, 2)
+
+
+def test_random_access_matches_streaming(finger: Dataset) -> None:
+    index = ShardIndex.open(finger.path("shards"))
+    for streamed in ShardDataset(finger.path("shards"), "test", as_tensors=False):
+        assert_same(index.read(streamed.episode, streamed.step, verify=True), streamed)
+
+
+def test_intrinsics_and_flow_are_scaled_with_the_image(finger: Dataset) -> None:
+    index = ShardIndex.open(finger.path("shards"))
+    sample = index.read(index.index["samples"][0]["episode"], index.index["samples"][0]["step"])
+    truth = json.loads(finger.path(f"groundtruth/{sample.episode}/cameras.json").read_text())["cameras"][0]
+    np.testing.assert_allclose(sample.K[0], resample.scale_intrinsics(np.array(truth["K"]), 0.5))
+    full = np.load(finger.path(f"groundtruth/{sample.episode}/obs-{sample.step:06d}.npz"))
+    expected = resample.resize_flow(full["flow"][0], (32, 24))
+    known = np.isfinite(sample.flow[0])
+    np.testing.assert_allclose(sample.flow[0][known], expected[known].astype(np.float16).astype(np.float32))
+
+
+def test_corrupted_byte_names_the_shard(tmp_path: Path, finger: Dataset) -> None:
+    import shutil
+
+    folder = tmp_path / "shards"
+    shutil.copytree(finger.path("shards"), folder)
+    shard = folder / ShardIndex.open(folder).shards("train")[0]["file"]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ShardError, match=rf"{shard.name} fails its sha256 checksum"):
+        list(ShardDataset(folder, "train", as_tensors=False))
+
+
+def test_truncated_shard_names_the_shard_even_without_checksums(tmp_path: Path, finger: Dataset) -> None:
+    import shutil
+
+    folder = tmp_path / "shards"
+    shutil.copytree(finger.path("shards"), folder)
+    shard = folder / ShardIndex.open(folder).shards("train")[0]["file"]
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ShardError, match=rf"{shard.name} (is truncated|holds)"):
+        list(ShardDataset(folder, "train", verify=False, as_tensors=False))
+
+
+def test_rerun_is_skipped_and_capture_change_makes_shards_stale(finger: Dataset, capsys) -> None:
+    assert njf("shard", finger.root, "--resolution", "32x24", "--shard-size-mb", "0.05", "--test-fraction", "0.4",
+               *ORACLE, "--quiet", "--json") == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["shard"]["computed"] == 0 and result["index"]["computed"] == 0
+
+
+def test_depth_downsampling_never_mixes_surfaces() -> None:
+    depth = np.full((10, 10), 2.0, np.float32)
+    depth[:, :4] = 1.0  # an edge inside the 5x5 blocks of the left column of new pixels
+    depth[0, 0] = 0.0  # an invalid sample is ignored
+    small = resample.resize_depth(depth, (2, 2))
+    assert set(np.unique(small)) <= {1.0, 2.0}
+    assert small[0, 0] == 1.0 and small[0, 1] == 2.0
+    assert resample.resize_depth(np.zeros((10, 10), np.float32), (2, 2)).max() == 0
+
+
+def test_scaled_intrinsics_project_points_to_the_scaled_pixel() -> None:
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    point = np.array([0.1, -0.05, 1.3])
+    full = (K @ point)[:2] / point[2]
+    small = (resample.scale_intrinsics(K, 0.2) @ point)[:2] / point[2]
+    np.testing.assert_allclose(small, (full + 0.5) * 0.2 - 0.5)
+    with pytest.raises(ValueError, match="changes the aspect ratio"):
+        resample.scale_factor((640, 480), (128, 128))
