@@ -12,7 +12,7 @@ import traceback
 
 import click
 
-from njf_cli import capture_commands, dataset_commands, shard_commands
+from njf_cli import calibrate_commands, capture_commands, dataset_commands, shard_commands
 from njf_cli.common import AppContext
 from njf_data import __version__
 from njf_data.errors import NjfError
@@ -35,6 +35,7 @@ def cli(ctx: click.Context, debug: bool) -> None:
 
 dataset_commands.register(cli)
 capture_commands.register(cli)
+calibrate_commands.register(cli)
 shard_commands.register(cli)
 
 
