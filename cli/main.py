@@ -12,7 +12,7 @@ import traceback
 
 import click
 
-from njf_cli import calibrate_commands, capture_commands, dataset_commands, shard_commands
+from njf_cli import calibrate_commands, capture_commands, dataset_commands, shard_commands, train_commands
 from njf_cli.common import AppContext
 from njf_data import __version__
 from njf_data.errors import NjfError
@@ -37,6 +37,7 @@ dataset_commands.register(cli)
 capture_commands.register(cli)
 calibrate_commands.register(cli)
 shard_commands.register(cli)
+train_commands.register(cli)
 
 
 def main(argv: list[str] | None = None) -> None:

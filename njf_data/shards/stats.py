@@ -18,6 +18,7 @@ def _values(sample: TrainingTuple) -> dict[str, np.ndarray]:
     return {
         "rgb": sample.rgb.reshape(-1, 3).astype(np.float64) / 255.0,
         "depth_m": sample.depth[valid_depth].reshape(-1, 1).astype(np.float64),
+        "robot_depth_m": sample.depth[valid_depth & sample.mask].reshape(-1, 1).astype(np.float64),
         "flow_px": sample.flow[known_flow].reshape(-1, 2).astype(np.float64),
         "robot_flow_px": sample.flow[known_flow & sample.mask].reshape(-1, 2).astype(np.float64),
         "mask": sample.mask.reshape(-1, 1).astype(np.float64),

@@ -1,0 +1,92 @@
+"""Turning shard samples into one training step's batch: views, rays, sample depths, targets.
+
+For each timestep of the batch (the paper's training loop) one camera is the input view
+and another the target view. Target rays go through pixel centres, a share of them drawn
+from the robot's pixels so the Jacobian gets enough signal; sample depths are stratified
+over [near, far] plus a few around the measured depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from njf_model.augment import randomise_input
+from njf_model.cameras import pixel_rays
+from njf_model.losses import RayTargets
+from njf_model.render import depths_around, stratified_depths
+
+
+@dataclass
+class StepBatch:
+    input_images: torch.Tensor  # (B, H, W, 3) uint8, randomised
+    input_K: torch.Tensor  # (B, 3, 3)
+    input_world_from_camera: torch.Tensor  # (B, 4, 4)
+    origins: torch.Tensor  # (B, R, 3)
+    directions: torch.Tensor  # (B, R, 3)
+    depths: torch.Tensor  # (B, R, S) sorted sample z-depths
+    target_K: torch.Tensor
+    target_world_from_camera: torch.Tensor
+    delta: torch.Tensor  # (B, n)
+    targets: RayTargets
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack loader tensors of several samples (episode/step kept as lists)."""
+    out = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else values
+    return out
+
+
+def _pick_views(cameras: int, batch: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(input, target) camera indices per sample, different from each other when there are two or more."""
+    inputs = torch.randint(cameras, (batch,), generator=generator)
+    if cameras == 1:
+        return inputs, inputs
+    shift = torch.randint(1, cameras, (batch,), generator=generator)
+    return inputs, (inputs + shift) % cameras
+
+
+def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator: torch.Generator) -> torch.Tensor:
+    """(R, 2) integer pixel positions (x, y) of one target view."""
+    height, width = mask.shape
+    robot = torch.nonzero(mask.flatten()).flatten()
+    n_robot = int(round(robot_fraction * rays)) if robot.numel() else 0
+    chosen = torch.randint(height * width, (rays - n_robot,), generator=generator)
+    if n_robot:
+        chosen = torch.cat([chosen, robot[torch.randint(robot.numel(), (n_robot,), generator=generator)]])
+    return torch.stack([chosen % width, chosen // width], dim=-1)
+
+
+def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fine: int, near: float, far: float,
+               depth_sigma: float, background_probability: float, patch_probability: float,
+               generator: torch.Generator) -> StepBatch:
+    """One step's batch from collated loader tensors (B timesteps of C cameras)."""
+    size, cameras = batch["rgb"].shape[0], batch["rgb"].shape[1]
+    inputs, targets = _pick_views(cameras, size, generator)
+    rows = torch.arange(size)
+    input_images = randomise_input(batch["rgb"][rows, inputs], batch["mask"][rows, inputs], generator,
+                                   background_probability=background_probability,
+                                   patch_probability=patch_probability)
+    pixels = torch.stack([_pick_pixels(batch["mask"][b, targets[b]], rays, robot_fraction, generator)
+                          for b in range(size)])
+    x, y = pixels[..., 0], pixels[..., 1]
+    target_K, target_pose = batch["K"][rows, targets], batch["world_from_camera"][rows, targets]
+    origins, directions = pixel_rays(target_K, target_pose, pixels.float())
+
+    def at_pixels(images: torch.Tensor) -> torch.Tensor:
+        return images[rows, targets][rows[:, None], y, x]
+
+    depth = at_pixels(batch["depth"])
+    flow = at_pixels(batch["flow"])
+    ray_targets = RayTargets(rgb=at_pixels(batch["rgb"]).float() / 255.0, depth=depth,
+                             depth_valid=(depth > 0) & (depth <= far),
+                             flow=flow, flow_valid=torch.isfinite(flow).all(-1))
+    sample_depths = torch.cat([stratified_depths(near, far, (size, rays), coarse, jitter=True, generator=generator),
+                               depths_around(depth, depth > 0, fine, depth_sigma, near, far, generator=generator)], -1)
+    return StepBatch(input_images, batch["K"][rows, inputs], batch["world_from_camera"][rows, inputs], origins,
+                     directions, torch.sort(sample_depths, -1).values, target_K, target_pose, batch["delta"],
+                     ray_targets)

@@ -1,0 +1,140 @@
+"""Training configuration: defaults, a TOML or JSON file, and command-line overrides.
+
+Every run saves its resolved configuration (``config.json`` in the run folder), so what a
+run did can always be read back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from njf_data.errors import NjfError
+
+
+@dataclass
+class ModelConfig:
+    feature_dim: int = 64
+    encoder_widths: tuple[int, int, int] = (32, 64, 128)
+    width: int = 96
+    layers: int = 4
+    frequencies: int = 6
+    jacobian_hidden: int = 64
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 3000
+    batch_size: int = 4  # timesteps (input images) per step
+    rays_per_image: int = 512  # target rays rendered per input image
+    learning_rate: float = 1e-3
+    final_learning_rate_fraction: float = 0.05  # cosine decay to this fraction of the rate
+    coarse_samples: int = 16  # stratified samples per training ray
+    fine_samples: int = 8  # per training ray, around the measured depth
+    inference_coarse_samples: int = 64  # inference: stratified, then importance samples from their weights
+    inference_fine_samples: int = 16
+    depth_sigma_m: float = 0.01
+    near_m: float | None = None  # None: from the shards' depth statistics
+    far_m: float | None = None
+    robot_ray_fraction: float = 0.5  # share of rays drawn from robot pixels of the target view
+    rgb_weight: float = 1.0
+    depth_weight: float = 1.0
+    flow_weight: float = 0.1
+    jacobian_phase_start: int | None = None  # from this step on, train only the Jacobian head on the flow loss
+    background_probability: float = 0.5
+    patch_probability: float = 0.3
+    shuffle_buffer: int = 32
+    checkpoint_every: int = 500
+    log_every: int = 10
+    seed: int = 0
+    threads: int | None = None  # torch intra-op threads; None: torch's default
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+
+def _convert(raw: Any, type_name: str, dotted: str) -> Any:
+    """A value from a file (already typed) or the command line (a string) as the field's type."""
+    if raw is None or (isinstance(raw, str) and raw.lower() in ("none", "null")):
+        if "None" not in type_name:
+            raise NjfError(f"setting {dotted} cannot be empty")
+        return None
+    try:
+        if type_name.startswith("bool"):
+            if isinstance(raw, str):
+                if raw.lower() not in ("true", "false"):
+                    raise ValueError(raw)
+                return raw.lower() == "true"
+            return bool(raw)
+        if type_name.startswith("int"):
+            return int(raw)
+        if type_name.startswith("float"):
+            return float(raw)
+        if type_name.startswith("tuple"):
+            return tuple(int(v) for v in (json.loads(raw) if isinstance(raw, str) else raw))
+    except (TypeError, ValueError):
+        raise NjfError(f"setting {dotted}={raw!r} is not a valid {type_name}") from None
+    return raw
+
+
+def _set(config: Any, dotted: str, raw: Any) -> None:
+    """Set ``a.b=value`` on nested dataclasses, converting ``raw`` to the field's type."""
+    *path, name = dotted.split(".")
+    target = config
+    for part in path:
+        target = getattr(target, part, None)
+        if not dataclasses.is_dataclass(target):
+            raise NjfError(f"unknown setting {dotted!r}; see njf_model/config.py for the settings")
+    fields = {f.name: f for f in dataclasses.fields(target)}
+    if name not in fields:
+        raise NjfError(f"unknown setting {dotted!r}; known here: {', '.join(sorted(fields))}")
+    setattr(target, name, _convert(raw, str(fields[name].type), dotted))
+
+
+def _flatten(values: dict, prefix: str = "") -> dict[str, Any]:
+    flat = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def load_config(path: Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """Defaults, then the file (``.toml`` or ``.json``), then ``key=value`` overrides."""
+    config = TrainConfig()
+    if path is not None:
+        path = Path(path)
+        try:
+            if path.suffix == ".toml":
+                if sys.version_info < (3, 11):
+                    raise NjfError(f"{path}: TOML configs need Python 3.11 or newer; use a .json config")
+                import tomllib
+
+                values = tomllib.loads(path.read_text())
+            else:
+                values = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise NjfError(f"cannot read config {path}: {e}") from None
+        for key, value in _flatten(values).items():
+            _set(config, key, value)
+    for item in overrides or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise NjfError(f"override {item!r} is not key=value (e.g. steps=200 or model.width=96)")
+        _set(config, key.strip(), value.strip())
+    return config
+
+
+def to_json(config: TrainConfig) -> dict:
+    return dataclasses.asdict(config)
+
+
+def from_json(values: dict) -> TrainConfig:
+    config = TrainConfig()
+    for key, value in _flatten(values).items():
+        _set(config, key, value)
+    return config

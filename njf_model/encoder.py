@@ -1,0 +1,52 @@
+"""The image encoder: a small CNN, trained from scratch, giving a feature volume at 1/2 resolution.
+
+Like pixelNeRF's ResNet encoder it keeps features from several depths (fine detail from
+the early layers, context from the deep ones), upsampled to a common 1/2 resolution and
+mixed by a 1x1 convolution. It is much smaller: no pretrained weights can be had here,
+and on a 2-core CPU every encoded image counts. GroupNorm instead of BatchNorm, since a
+batch holds only a few images.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from njf_model.shapes import Float, Tensor, UInt8, shaped
+
+IMAGE_MEAN, IMAGE_STD = 0.5, 0.25
+
+
+def _block(channels_in: int, channels_out: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(channels_in, channels_out, 3, stride=stride, padding=1, bias=False),
+        nn.GroupNorm(8, channels_out), nn.ReLU(inplace=True),
+        nn.Conv2d(channels_out, channels_out, 3, padding=1, bias=False),
+        nn.GroupNorm(8, channels_out), nn.ReLU(inplace=True),
+    )
+
+
+class ImageEncoder(nn.Module):
+    """(B, H, W, 3) uint8 images -> (B, F, H/2, W/2) features."""
+
+    downsampling = 2
+
+    def __init__(self, feature_dim: int = 64, widths: tuple[int, int, int] = (32, 64, 128)):
+        super().__init__()
+        self.stages = nn.ModuleList([_block(3, widths[0], 2), _block(widths[0], widths[1], 2),
+                                     _block(widths[1], widths[2], 2)])
+        self.mix = nn.Conv2d(sum(widths), feature_dim, 1)
+        self.feature_dim = feature_dim
+
+    @shaped
+    def forward(self, images: UInt8[Tensor, "B H W 3"]) -> Float[Tensor, "B F h w"]:
+        x = (images.permute(0, 3, 1, 2).float() / 255.0 - IMAGE_MEAN) / IMAGE_STD
+        levels = []
+        for stage in self.stages:
+            x = stage(x)
+            levels.append(x)
+        size = levels[0].shape[-2:]
+        upsampled = [levels[0]] + [F.interpolate(level, size=size, mode="bilinear", align_corners=False)
+                                   for level in levels[1:]]
+        return self.mix(torch.cat(upsampled, dim=1))

@@ -1,0 +1,132 @@
+"""The Neural Jacobian Field: density, colour and Jacobian at any 3D point, from one image.
+
+pixelNeRF's recipe (the paper's "Neural 3D Reconstruction"): a point x is projected into the
+input camera, the image features there are sampled bilinearly, joined with a sine-cosine
+encoding of x in the input camera's frame, and an MLP maps them to density σ, colour c and the
+Jacobian J (3 x n). Working in the input camera's frame makes the field a function of what
+the camera sees, not of where the camera stands.
+
+The Jacobian is a small MLP head on the shared trunk. A point's sensitivity to each command
+is tied to which part of the robot it belongs to, which the trunk already encodes for the
+geometry; a separate network would double the cost of every sample on this CPU budget. The
+head has its own hidden layer so it still has capacity when the trunk is frozen (the
+optional second training phase). J is predicted in the input camera's frame and rotated to
+the world.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from njf_model.cameras import to_camera
+from njf_model.encoder import ImageEncoder
+from njf_model.shapes import Float, Tensor, UInt8, shaped
+
+
+@dataclass
+class FieldConfig:
+    n_commands: int
+    feature_dim: int = 64
+    encoder_widths: tuple[int, int, int] = (32, 64, 128)
+    width: int = 96
+    layers: int = 4
+    frequencies: int = 6
+    jacobian_hidden: int = 64
+    scene_depth_m: float = 1.0  # typical depth of the scene from a camera: points are centred there
+    scene_scale_m: float = 0.5  # and divided by this, so encoded coordinates are about [-1, 1]
+    jacobian_scale_m: float = 0.1  # typical |J| in metres per normalised command unit
+    density_scale: float = 10.0  # density per metre at raw output 1, for well-conditioned alphas
+
+
+@dataclass
+class Encoding:
+    """One encoded input view: its feature volume (already mapped into the MLP's input and skip
+    layers, see :class:`NeuralJacobianField`) and its camera."""
+
+    features: Float[Tensor, "B F h w"]
+    K: Float[Tensor, "B 3 3"]
+    world_from_camera: Float[Tensor, "B 4 4"]
+    image_size: tuple[int, int]  # (width, height) of the input image
+
+
+@dataclass
+class FieldOutputs:
+    density: Float[Tensor, "B N"]  # per metre
+    rgb: Float[Tensor, "B N 3"]  # in [0, 1]
+    jacobian: Float[Tensor, "B N 3 n"]  # world frame, metres per normalised command unit
+
+
+def positional_encoding(x: Tensor, frequencies: int) -> Tensor:
+    """[x, sin(2^k π x), cos(2^k π x)] for k < frequencies (the NeRF encoding)."""
+    scales = (2.0 ** torch.arange(frequencies, dtype=x.dtype, device=x.device)) * math.pi
+    angles = x[..., None] * scales  # (..., 3, L)
+    return torch.cat([x, angles.sin().flatten(-2), angles.cos().flatten(-2)], dim=-1)
+
+
+class NeuralJacobianField(nn.Module):
+    """Encoder plus field MLP. :meth:`encode` once per input image, then :meth:`query` points."""
+
+    def __init__(self, config: FieldConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = ImageEncoder(config.feature_dim, tuple(config.encoder_widths))
+        encoded = 3 + 6 * config.frequencies
+        # The first layer acts on [encoding(x), features(x)]; its feature half (and the skip that
+        # feeds features in again halfway, as pixelNeRF does) is linear, and so is bilinear
+        # sampling, so both are applied once per feature-map pixel at encode time instead of
+        # once per sample point: the same function, a fraction of the cost.
+        self.point_input = nn.Linear(encoded, config.width)
+        self.feature_input = nn.Conv2d(config.feature_dim, config.width, 1, bias=False)
+        self.feature_skip = nn.Conv2d(config.feature_dim, config.width, 1, bias=False)
+        self.trunk = nn.ModuleList([nn.Linear(config.width, config.width) for _ in range(config.layers - 1)])
+        self.density_head = nn.Linear(config.width, 1)
+        self.rgb_head = nn.Linear(config.width, 3)
+        self.jacobian_head = nn.Sequential(nn.Linear(config.width, config.jacobian_hidden), nn.ReLU(inplace=True),
+                                           nn.Linear(config.jacobian_hidden, 3 * config.n_commands))
+        nn.init.zeros_(self.jacobian_head[-1].weight)  # start from "nothing moves"
+        nn.init.zeros_(self.jacobian_head[-1].bias)
+
+    @shaped
+    def encode(self, images: UInt8[Tensor, "B H W 3"], K: Float[Tensor, "B 3 3"],
+               world_from_camera: Float[Tensor, "B 4 4"]) -> Encoding:
+        features = self.encoder(images)
+        volume = torch.cat([self.feature_input(features), self.feature_skip(features)], dim=1)
+        return Encoding(volume, K, world_from_camera, (images.shape[2], images.shape[1]))
+
+    def jacobian_parameters(self) -> list[nn.Parameter]:
+        return list(self.jacobian_head.parameters())
+
+    def query(self, encoding: Encoding, points: Float[Tensor, "B N 3"]) -> FieldOutputs:
+        """σ, c and J at world points (B, N, 3)."""
+        c = self.config
+        camera_points = to_camera(points, encoding.world_from_camera)
+        from_features, skip = self._sample_features(encoding, camera_points).split(c.width, dim=-1)
+        centred = (camera_points - camera_points.new_tensor([0.0, 0.0, c.scene_depth_m])) / c.scene_scale_m
+        h = F.relu(self.point_input(positional_encoding(centred, c.frequencies)) + from_features)
+        skip_at = len(self.trunk) // 2
+        for i, layer in enumerate(self.trunk):
+            if i == skip_at:
+                h = h + skip
+            h = F.relu(layer(h)) + h  # residual: trains faster from scratch
+        density = F.softplus(self.density_head(h)[..., 0] - 1.0) * c.density_scale
+        rgb = torch.sigmoid(self.rgb_head(h))
+        jacobian_camera = self.jacobian_head(h).unflatten(-1, (3, c.n_commands)) * c.jacobian_scale_m
+        rotation = encoding.world_from_camera[:, None, :3, :3]
+        return FieldOutputs(density, rgb, rotation @ jacobian_camera)
+
+    def _sample_features(self, encoding: Encoding, camera_points: Tensor) -> Tensor:
+        """The feature volume, bilinearly, at the points' projections into the input view (zeros outside it)."""
+        K = encoding.K
+        z = camera_points[..., 2].clamp(min=1e-4)
+        x = camera_points[..., 0] / z * K[:, None, 0, 0] + K[:, None, 0, 2]
+        y = camera_points[..., 1] / z * K[:, None, 1, 1] + K[:, None, 1, 2]
+        width, height = encoding.image_size
+        # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
+        grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
+        sampled = F.grid_sample(encoding.features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return sampled[..., 0].transpose(1, 2)

@@ -1,0 +1,121 @@
+"""Using a trained run: encode an image once, then query the field, render depth, flow and
+per-pixel Jacobians. Evaluation and control use only this.
+
+    model = TrainedModel.load("runs/poppy")
+    encoding = model.encode(image, K, world_from_camera)     # (H, W, 3) uint8, one view
+    out = model.render(encoding, K, world_from_camera, pixels, delta=du)
+    J2 = model.pixel_jacobians(encoding, K, world_from_camera, pixels)   # (N, 2, n)
+
+Images must be at the run's training resolution with K scaled accordingly (see
+``njf_data.shards.resample``); commands are normalised (docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from njf_data.errors import NjfError
+from njf_model.cameras import pixel_rays, to_camera
+from njf_model.field import Encoding, FieldConfig, FieldOutputs, NeuralJacobianField
+from njf_model.render import render_coarse_to_fine
+from njf_model.train import latest_checkpoint
+
+
+def _tensor(value, dtype=torch.float32) -> torch.Tensor:
+    return value.to(dtype) if isinstance(value, torch.Tensor) else torch.as_tensor(np.asarray(value), dtype=dtype)
+
+
+def image_pixels(width: int, height: int) -> torch.Tensor:
+    """(H*W, 2) pixel centres (x, y) in row-major order."""
+    yy, xx = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
+                            indexing="ij")
+    return torch.stack([xx.flatten(), yy.flatten()], dim=-1)
+
+
+@dataclass
+class Rendered:
+    """Per pixel (N,): depth (m), opacity, rgb (N, 3), surface point (N, 3) world, surface Jacobian
+    (N, 3, n) world per normalised command, flow (N, 2) px in the rendering camera if a delta was given."""
+
+    depth: torch.Tensor
+    opacity: torch.Tensor
+    rgb: torch.Tensor
+    surface: torch.Tensor
+    jacobian: torch.Tensor
+    flow: torch.Tensor | None
+
+
+class TrainedModel:
+    """A trained Neural Jacobian Field in evaluation mode."""
+
+    def __init__(self, field: NeuralJacobianField, meta: dict, step: int):
+        self.field, self.meta, self.step = field.eval(), meta, step
+        self.near, self.far = meta["near_m"], meta["far_m"]
+        self.coarse = meta.get("inference_coarse_samples", 64)
+        self.fine = meta.get("inference_fine_samples", 16)
+        self.command_names = meta["command_names"]
+        self.resolution = tuple(meta["resolution"])
+
+    @classmethod
+    def load(cls, run: Path | str, checkpoint: Path | str | None = None) -> TrainedModel:
+        run = Path(run)
+        path = Path(checkpoint) if checkpoint else latest_checkpoint(run)
+        if path is None or not path.is_file() or not (run / "model.json").is_file():
+            raise NjfError(f"{run} holds no trained model (no checkpoint); train one with `njf train`")
+        meta = json.loads((run / "model.json").read_text())
+        state = torch.load(path, weights_only=False)
+        config = dict(meta["field"])
+        config["encoder_widths"] = tuple(config["encoder_widths"])
+        field = NeuralJacobianField(FieldConfig(**config))
+        field.load_state_dict(state["model"])
+        return cls(field, meta, state["step"])
+
+    @torch.no_grad()
+    def encode(self, image, K, world_from_camera) -> Encoding:
+        """One view: image (H, W, 3) uint8 at the training resolution, K (3, 3), world_from_camera (4, 4)."""
+        image = _tensor(image, torch.uint8)
+        if tuple(image.shape[1::-1]) != self.resolution:
+            raise NjfError(f"the image is {image.shape[1]}x{image.shape[0]}, the model was trained at "
+                           f"{self.resolution[0]}x{self.resolution[1]}; resize it (and scale K) first")
+        return self.field.encode(image[None], _tensor(K)[None], _tensor(world_from_camera)[None])
+
+    @torch.no_grad()
+    def query(self, encoding: Encoding, points) -> FieldOutputs:
+        """σ, c, J at world points (N, 3) (batch of one)."""
+        return self.field.query(encoding, _tensor(points)[None])
+
+    @torch.no_grad()
+    def render(self, encoding: Encoding, K, world_from_camera, pixels, *, delta=None, chunk: int = 4096) -> Rendered:
+        """Render the rays through ``pixels`` (N, 2) of a camera (K, world_from_camera)."""
+        K, pose, pixels = _tensor(K)[None], _tensor(world_from_camera)[None], _tensor(pixels)
+        delta = None if delta is None else _tensor(delta)[None]
+        parts = []
+        for start in range(0, pixels.shape[0], chunk):
+            origins, directions = pixel_rays(K, pose, pixels[None, start:start + chunk])
+            flow_kwargs = {} if delta is None else {"delta": delta, "target_K": K, "target_world_from_camera": pose}
+            parts.append(render_coarse_to_fine(lambda p: self.field.query(encoding, p), origins, directions,
+                                               self.near, self.far, coarse=self.coarse, fine=self.fine,
+                                               **flow_kwargs))
+        cat = lambda name: torch.cat([getattr(p, name)[0] for p in parts])  # noqa: E731
+        return Rendered(cat("depth"), cat("opacity"), cat("rgb"), cat("surface"), cat("jacobian"),
+                        cat("flow") if delta is not None else None)
+
+    @torch.no_grad()
+    def pixel_jacobians(self, encoding: Encoding, K, world_from_camera, pixels) -> tuple[torch.Tensor, Rendered]:
+        """(N, 2, n) image-space Jacobians d(pixel)/d(δu) of the surface points seen at ``pixels``,
+        through the projection's derivative; and the rendering they came from."""
+        rendered = self.render(encoding, K, world_from_camera, pixels)
+        K, pose = _tensor(K), _tensor(world_from_camera)
+        camera = to_camera(rendered.surface[None], pose[None])[0]
+        x, y, z = camera.unbind(-1)
+        z = z.clamp(min=1e-6)
+        zeros = torch.zeros_like(z)
+        d_pixel_d_camera = torch.stack([torch.stack([K[0, 0] / z, zeros, -K[0, 0] * x / z ** 2], -1),
+                                        torch.stack([zeros, K[1, 1] / z, -K[1, 1] * y / z ** 2], -1)], -2)
+        d_camera_d_world = pose[:3, :3].T
+        return d_pixel_d_camera @ d_camera_d_world @ rendered.jacobian, rendered

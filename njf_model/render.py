@@ -1,0 +1,131 @@
+"""Volume rendering of RGB, depth and flow from any field (the paper's "Training via
+Differentiable Rendering").
+
+The renderer takes a ``query(points) -> FieldOutputs`` function and knows nothing of the
+network behind it. Along each target ray it samples z-depths between near and far (rays
+are scaled so that t is the z-depth), composites density into weights, and renders
+
+- RGB and depth: Σ w c and Σ w t;
+- flow: every sample is advected by its Jacobian, x + J δu; the original and advected
+  points are composited (with weights normalised by the ray's opacity, so the result is
+  the expected surface point), both are projected into the target camera, and the flow is
+  the difference of the projections.
+
+Sampling: stratified samples over [near, far]; then either samples around a known depth
+(training: we have RGB-D) or importance samples from a first coarse pass (inference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from njf_model.cameras import project
+from njf_model.field import FieldOutputs
+from njf_model.shapes import Float, Tensor, shaped
+
+Query = Callable[[Tensor], FieldOutputs]
+
+
+@dataclass
+class RenderOutputs:
+    rgb: Float[Tensor, "B R 3"]
+    depth: Float[Tensor, "B R"]
+    opacity: Float[Tensor, "B R"]
+    flow: Float[Tensor, "B R 2"] | None
+    surface: Float[Tensor, "B R 3"]  # the expected surface point (world)
+    jacobian: Float[Tensor, "B R 3 n"]  # composited Jacobian at the surface (world)
+
+
+@shaped
+def stratified_depths(near: float, far: float, shape: tuple[int, int], samples: int, *, jitter: bool,
+                      generator: torch.Generator | None = None) -> Float[Tensor, "B R S"]:
+    """``samples`` z-depths per ray, one in each of equal bins of [near, far] (random within it if jitter)."""
+    edges = torch.linspace(near, far, samples + 1)
+    low, width = edges[:-1], edges[1:] - edges[:-1]
+    offset = torch.rand(*shape, samples, generator=generator) if jitter else torch.full((*shape, samples), 0.5)
+    return low + offset * width
+
+
+@shaped
+def depths_around(depth: Float[Tensor, "B R"], valid: Tensor, samples: int, sigma: float, near: float, far: float,
+                  generator: torch.Generator | None = None) -> Float[Tensor, "B R S"]:
+    """Samples drawn around a measured depth (uniform over [near, far] where it is invalid)."""
+    around = depth[..., None] + sigma * torch.randn(*depth.shape, samples, generator=generator)
+    uniform = near + (far - near) * torch.rand(*depth.shape, samples, generator=generator)
+    return torch.where(valid[..., None], around, uniform).clamp(near, far)
+
+
+@shaped
+def importance_depths(depths: Float[Tensor, "B R S"], weights: Float[Tensor, "B R S"], samples: int
+                      ) -> Float[Tensor, "B R T"]:
+    """Deterministic samples from the piecewise-constant pdf of ``weights`` over sorted ``depths``."""
+    pdf = weights + 1e-5
+    pdf = pdf / pdf.sum(-1, keepdim=True)
+    cdf = torch.cumsum(pdf, -1)
+    cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf], -1)
+    u = ((torch.arange(samples, dtype=depths.dtype) + 0.5) / samples).expand(*depths.shape[:-1], samples).contiguous()
+    index = torch.searchsorted(cdf, u, right=True).clamp(1, depths.shape[-1])
+    below = torch.gather(cdf, -1, index - 1)
+    above = torch.gather(cdf, -1, index.clamp(max=depths.shape[-1]))
+    fraction = (u - below) / (above - below).clamp(min=1e-8)
+    padded = torch.cat([depths, depths[..., -1:]], -1)
+    left = torch.gather(padded, -1, index - 1)
+    right = torch.gather(padded, -1, index)
+    return left + fraction * (right - left)
+
+
+@shaped
+def composite_weights(density: Float[Tensor, "B R S"], depths: Float[Tensor, "B R S"],
+                      ray_length_per_depth: Float[Tensor, "B R"]) -> Float[Tensor, "B R S"]:
+    """Alpha-compositing weights T_i (1 - exp(-σ_i δ_i)) with δ the metric length of each interval."""
+    deltas = torch.cat([depths[..., 1:] - depths[..., :-1], torch.full_like(depths[..., :1], 1e-3)], -1)
+    alpha = 1.0 - torch.exp(-density * deltas * ray_length_per_depth[..., None])
+    transmittance = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1.0 - alpha + 1e-10], -1), -1)[..., :-1]
+    return alpha * transmittance
+
+
+def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tensor, *,
+                delta: Tensor | None = None, target_K: Tensor | None = None,
+                target_world_from_camera: Tensor | None = None) -> RenderOutputs:
+    """Render rays (B, R) at the given sorted sample depths (B, R, S).
+
+    With ``delta`` (B, n) and the target camera, also renders the flow the command change
+    would cause in that camera.
+    """
+    batch, rays, samples = depths.shape
+    points = origins[:, :, None, :] + depths[..., None] * directions[:, :, None, :]
+    outputs = query(points.reshape(batch, rays * samples, 3))
+    density = outputs.density.reshape(batch, rays, samples)
+    weights = composite_weights(density, depths, directions.norm(dim=-1))
+    opacity = weights.sum(-1)
+    rgb = (weights[..., None] * outputs.rgb.reshape(batch, rays, samples, 3)).sum(-2)
+    depth = (weights * depths).sum(-1)
+    normalised = weights / opacity.clamp(min=1e-6)[..., None]
+    surface = (normalised[..., None] * points).sum(-2)
+    jacobian = outputs.jacobian.reshape(batch, rays, samples, 3, -1)
+    surface_jacobian = (normalised[..., None, None] * jacobian).sum(2)
+    flow = None
+    if delta is not None:
+        motion = (jacobian @ delta[:, None, None, :, None])[..., 0]  # (B, R, S, 3)
+        moved = (normalised[..., None] * (points + motion)).sum(-2)
+        before, _ = project(surface, target_K, target_world_from_camera)
+        after, _ = project(moved, target_K, target_world_from_camera)
+        flow = after - before
+    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian)
+
+
+def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, near: float, far: float, *,
+                          coarse: int, fine: int, **flow_kwargs) -> RenderOutputs:
+    """Inference: a coarse pass without gradients places the fine samples; one pass renders all."""
+    shape = origins.shape[:2]
+    coarse_depths = stratified_depths(near, far, shape, coarse, jitter=False)
+    with torch.no_grad():
+        first = query((origins[:, :, None, :] + coarse_depths[..., None] * directions[:, :, None, :])
+                      .reshape(shape[0], -1, 3))
+        weights = composite_weights(first.density.reshape(*shape, coarse), coarse_depths, directions.norm(dim=-1))
+        fine_depths = importance_depths(coarse_depths, weights, fine)
+    depths, _ = torch.sort(torch.cat([coarse_depths, fine_depths], -1), -1)
+    return render_rays(query, origins, directions, depths, **flow_kwargs)

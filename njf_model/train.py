@@ -1,0 +1,266 @@
+"""`njf train`: fit the Neural Jacobian Field to a dataset's shards.
+
+A run folder holds everything about a run::
+
+    RUN/config.json          the resolved training configuration
+    RUN/model.json           what inference needs: field config, commands, normalisation, near/far
+    RUN/metrics.jsonl        one JSON line per logged step (loss terms, rays/s, learning rate)
+    RUN/checkpoints/step-NNNNNN.pt and latest.json (the newest complete checkpoint)
+
+Checkpoints are written atomically and hold the model, optimiser, scheduler, every random
+generator and the loader's position, so ``--resume`` continues exactly where the run
+stopped. Under ``torchrun`` (gloo on CPU) each rank reads its own shards and DDP averages
+the gradients; rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from njf_data.dataset import SHARDS_DIR, Dataset
+from njf_data.errors import NjfError
+from njf_data.jsonio import write_json_atomic
+from njf_data.shards import ShardDataset, ShardIndex
+from njf_data.stages import dataset_status
+from njf_model.batch import StepBatch, collate, make_batch
+from njf_model.config import TrainConfig, from_json, to_json
+from njf_model.field import FieldConfig, NeuralJacobianField
+from njf_model.losses import LossWeights, rendering_losses
+from njf_model.render import render_rays
+
+
+class TrainingStep(nn.Module):
+    """The loss of one batch as a module's forward, so DDP can wrap it."""
+
+    def __init__(self, field: NeuralJacobianField, weights: LossWeights):
+        super().__init__()
+        self.field, self.weights = field, weights
+
+    def forward(self, batch: StepBatch) -> dict[str, torch.Tensor]:
+        encoding = self.field.encode(batch.input_images, batch.input_K, batch.input_world_from_camera)
+        outputs = render_rays(lambda points: self.field.query(encoding, points), batch.origins, batch.directions,
+                              batch.depths, delta=batch.delta, target_K=batch.target_K,
+                              target_world_from_camera=batch.target_world_from_camera)
+        return rendering_losses(outputs, batch.targets, self.weights)
+
+
+class SampleStream:
+    """Endless, resumable stream of training samples: epoch by epoch, reshuffled each epoch."""
+
+    def __init__(self, folder: Path, config: TrainConfig, epoch: int = 0, position: int = 0):
+        self.dataset = ShardDataset(folder, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed)
+        self.epoch, self.position = epoch, position
+        self._iterator = self._start()
+
+    def _start(self):
+        self.dataset.set_epoch(self.epoch)
+        iterator = iter(self.dataset)
+        for _ in range(self.position):  # resuming: replay the epoch's order up to where it stopped
+            next(iterator)
+        return iterator
+
+    def take(self, count: int) -> list[dict]:
+        samples = []
+        while len(samples) < count:
+            try:
+                samples.append(next(self._iterator))
+                self.position += 1
+            except StopIteration:
+                self.epoch, self.position = self.epoch + 1, 0
+                self._iterator = self._start()
+        return samples
+
+
+def scene_bounds(index: dict, config: TrainConfig) -> tuple[float, float, float, float]:
+    """(near, far, typical depth, scale) in metres around the robot, from the config or the shards' statistics.
+
+    The bounds come from the robot's depths, not the whole image's: a table plane reaches to
+    the horizon, and sampling out to it would waste every ray. What lies beyond ``far`` is
+    rendered as a backdrop at ``far`` and its depth is not supervised.
+    """
+    robot = index["stats"].get("robot_depth_m")
+    if robot is None and (config.near_m is None or config.far_m is None):
+        raise NjfError("the shards have no valid robot depth to set near/far from; give --set near_m=... far_m=...")
+    near = config.near_m if config.near_m is not None else max(0.02, 0.8 * robot["min"][0])
+    far = config.far_m if config.far_m is not None else 1.25 * robot["max"][0]
+    if not 0 < near < far:
+        raise NjfError(f"near {near} and far {far} must satisfy 0 < near < far")
+    typical = robot["mean"][0] if robot else (near + far) / 2
+    return near, far, typical, (far - near) / 2
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("gloo")
+    return (torch.distributed.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _check_shards_fresh(dataset: Dataset, allow_stale: bool) -> None:
+    status = {s.name: s for s in dataset_status(dataset)}
+    index_status = status.get("shard-index")
+    if index_status is None or index_status.state == "missing":
+        raise NjfError(f"{dataset.root} has no shards; run `njf shard {dataset.root}` first")
+    if index_status.state != "done" and not allow_stale:
+        raise NjfError(f"the shards of {dataset.root} are {index_status.state} ({index_status.reason or 'unfinished'});"
+                       f" rerun `njf shard {dataset.root}`, or pass --allow-stale to train on them anyway")
+
+
+def _learning_rate_factor(config: TrainConfig):
+    def factor(step: int) -> float:
+        progress = min(step / max(config.steps, 1), 1.0)
+        return config.final_learning_rate_fraction + (1 - config.final_learning_rate_fraction) * 0.5 * (
+            1 + math.cos(math.pi * progress))
+    return factor
+
+
+def _make_optimizer(field: NeuralJacobianField, config: TrainConfig, step: int):
+    """Adam over everything, or only the Jacobian head in the second phase."""
+    jacobian_phase = config.jacobian_phase_start is not None and step >= config.jacobian_phase_start
+    for name, parameter in field.named_parameters():
+        parameter.requires_grad_(not jacobian_phase or name.startswith("jacobian_head"))
+    parameters = field.jacobian_parameters() if jacobian_phase else list(field.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+    for group in optimizer.param_groups:  # the schedule is a function of the step: start it there
+        group["initial_lr"] = config.learning_rate
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _learning_rate_factor(config), last_epoch=step - 1)
+    return optimizer, scheduler, jacobian_phase
+
+
+def _save_checkpoint(run: Path, state: dict) -> Path:
+    folder = run / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"step-{state['step']:06d}.pt"
+    partial = path.with_suffix(".pt.partial")
+    torch.save(state, partial)
+    os.replace(partial, path)
+    write_json_atomic(folder / "latest.json", {"step": state["step"], "file": path.name})
+    return path
+
+
+def latest_checkpoint(run: Path) -> Path | None:
+    pointer = run / "checkpoints" / "latest.json"
+    if not pointer.is_file():
+        return None
+    return run / "checkpoints" / json.loads(pointer.read_text())["file"]
+
+
+def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, resume: bool = False,
+          until: int | None = None, allow_stale: bool = False, progress=None) -> dict:
+    """Train (or resume) the run in ``run`` on the dataset's shards; return a summary."""
+    dataset = Dataset.open(dataset_root)
+    run = Path(run)
+    rank, world = _distributed()
+    _check_shards_fresh(dataset, allow_stale)
+    folder = dataset.path(SHARDS_DIR)
+    index = ShardIndex.open(folder).index
+    n_commands = len(index["command_names"])
+    checkpoint = None
+    if resume:
+        path = latest_checkpoint(run)
+        if path is None:
+            raise NjfError(f"{run} has no checkpoint to resume from; start it without --resume")
+        checkpoint = torch.load(path, weights_only=False)
+        config = from_json(checkpoint["config"])
+        if checkpoint["n_commands"] != n_commands:
+            raise NjfError(f"{run} was trained with {checkpoint['n_commands']} command channels, the shards of "
+                           f"{dataset.root} have {n_commands}; resume on the dataset it was trained on")
+    elif latest_checkpoint(run) is not None:
+        raise NjfError(f"{run} already holds a run; pass --resume to continue it, or choose a new --out")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+
+    near, far, typical_depth, scale = scene_bounds(index, config)
+    field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
+                               **asdict(config.model))
+    torch.manual_seed(config.seed)
+    field = NeuralJacobianField(field_config)
+    step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight))
+    model = torch.nn.parallel.DistributedDataParallel(step_module) if world > 1 else step_module
+    generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
+    start, epoch, position = 0, 0, 0
+    if checkpoint is not None:
+        field.load_state_dict(checkpoint["model"])
+        start, epoch, position = checkpoint["step"], checkpoint["epoch"], checkpoint["position"]
+        generator.set_state(checkpoint["generators"][rank])
+        torch.set_rng_state(checkpoint["torch_rng"])
+    optimizer, scheduler, jacobian_phase = _make_optimizer(field, config, start)
+    if checkpoint is not None and checkpoint["jacobian_phase"] == jacobian_phase:
+        optimizer.load_state_dict(checkpoint["optimizer"])
+    stream = SampleStream(folder, config, epoch, position)
+    if rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run / "config.json", to_json(config))
+        write_json_atomic(run / "model.json", {
+            "field": asdict(field_config), "command_names": index["command_names"],
+            "command_normalisation": index["command_normalisation"], "resolution": index["resolution"],
+            "near_m": near, "far_m": far, "inference_coarse_samples": config.inference_coarse_samples,
+            "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root),
+            "shard_inputs": index["inputs"],
+            "sources": index["sources"]})
+    end = min(config.steps, until) if until is not None else config.steps
+    rays_per_step = config.batch_size * config.rays_per_image * world
+    last_log, last_log_step, started = time.perf_counter(), start, time.perf_counter()
+    losses = {}
+    if progress is not None:
+        progress.start(start, end)
+    for step in range(start, end):
+        if config.jacobian_phase_start is not None and step == config.jacobian_phase_start:
+            optimizer, scheduler, jacobian_phase = _make_optimizer(field, config, step)
+        batch = make_batch(collate(stream.take(config.batch_size)), rays=config.rays_per_image,
+                           robot_fraction=config.robot_ray_fraction, coarse=config.coarse_samples,
+                           fine=config.fine_samples, near=near, far=far, depth_sigma=config.depth_sigma_m,
+                           background_probability=config.background_probability,
+                           patch_probability=config.patch_probability, generator=generator)
+        losses = model(batch)
+        if not torch.isfinite(losses["total"]):
+            last = latest_checkpoint(run)
+            raise NjfError(f"the loss became {losses['total'].item()} at step {step}; nothing was saved for it "
+                           f"(last good checkpoint: {last or 'none'}); lower learning_rate and resume")
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimizer.step()
+        scheduler.step()
+        done = step + 1
+        if rank == 0 and (done % config.log_every == 0 or done == end):
+            now = time.perf_counter()
+            record = {"step": done, **{k: float(v.detach()) for k, v in losses.items()},
+                      "learning_rate": scheduler.get_last_lr()[0], "jacobian_phase": jacobian_phase,
+                      "rays_per_s": rays_per_step * (done - last_log_step) / max(now - last_log, 1e-9),
+                      "seconds": now - started}
+            with open(run / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(record) + "\n")
+            last_log, last_log_step = now, done
+            if progress is not None:
+                progress.update(done, record)
+        if rank == 0 and (done % config.checkpoint_every == 0 or done == end):
+            generators = [generator.get_state()]
+            if world > 1:
+                generators = [None] * world
+                torch.distributed.all_gather_object(generators, generator.get_state())
+            _save_checkpoint(run, {"step": done, "model": field.state_dict(), "optimizer": optimizer.state_dict(),
+                                   "jacobian_phase": jacobian_phase, "generators": generators,
+                                   "torch_rng": torch.get_rng_state(), "epoch": stream.epoch,
+                                   "position": stream.position, "config": to_json(config),
+                                   "field_config": asdict(field_config), "n_commands": n_commands})
+        elif world > 1 and (done % config.checkpoint_every == 0 or done == end):
+            torch.distributed.all_gather_object([None] * world, generator.get_state())
+    if progress is not None:
+        progress.finish()
+    summary = {"run": str(run), "steps": end, "final_loss": {k: float(v.detach()) for k, v in losses.items()},
+               "seconds": time.perf_counter() - started, "world_size": world}
+    if world > 1:  # DDP keeps replicas equal; check it rather than trust it
+        checksums = [None] * world
+        torch.distributed.all_gather_object(checksums, float(sum(p.double().sum() for p in field.parameters())))
+        summary["ranks_in_sync"] = len(set(checksums)) == 1
+    return summary

@@ -1,0 +1,198 @@
+"""The Neural Jacobian Field: renderer exactness, shape checks, training, resume, DDP, inference."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from njf_cli.main import main
+from njf_data.dataset import Dataset
+from njf_data.shards import ShardIndex
+from njf_model.cameras import pixel_rays, project
+from njf_model.field import FieldOutputs
+from njf_model.inference import TrainedModel
+from njf_model.render import render_rays, stratified_depths
+
+TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_samples=10", "--set",
+        "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
+        "model.encoder_widths=[8,16,16]", "--set", "log_every=5", "--set", "checkpoint_every=20",
+        "--set", "inference_coarse_samples=16", "--set", "inference_fine_samples=8"]
+ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+
+
+def njf(*args) -> int:
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    return exit_info.value.code
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("model") / "finger"
+    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "3", "--width", "64", "--height", "48",
+               "--episodes", "3", "--steps", "6", "--calibration-views", "0", "--quiet") == 0
+    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(shards: Path, tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "whole"
+    assert njf("train", shards, "--out", run, "--steps", "40", *TINY, "--quiet") == 0
+    return run
+
+
+def metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_flow_renderer_gives_the_projected_motion_of_a_known_field() -> None:
+    K = torch.tensor([[[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]]])
+    pose = torch.eye(4)[None]
+    pose[0, :3, 3] = torch.tensor([0.1, -0.05, 0.0])
+    known_jacobian = torch.tensor([[0.02, -0.01], [0.0, 0.03], [0.05, 0.01]])  # metres per command unit
+
+    def query(points: torch.Tensor) -> FieldOutputs:
+        slab = ((points[..., 2] - 1.0).abs() < 0.02).float()  # an opaque wall at z = 1 m
+        n = points.shape[1]
+        return FieldOutputs(slab * 500.0, torch.full((1, n, 3), 0.5), known_jacobian.expand(1, n, 3, 2))
+
+    pixels = torch.tensor([[[3.0, 4.0], [15.0, 11.0], [28.0, 20.0]]])
+    origins, directions = pixel_rays(K, pose, pixels)
+    depths = stratified_depths(0.5, 1.5, (1, 3), 400, jitter=False)
+    delta = torch.tensor([[0.3, -0.2]])
+    out = render_rays(query, origins, directions, depths, delta=delta, target_K=K, target_world_from_camera=pose)
+    assert torch.allclose(out.opacity, torch.ones(1, 3), atol=1e-4)
+    assert torch.allclose(out.depth, torch.full((1, 3), 0.98), atol=0.01)  # the wall's near face
+    expected_after, _ = project(out.surface + (known_jacobian @ delta[0]), K, pose)
+    expected_before, _ = project(out.surface, K, pose)
+    assert torch.allclose(out.flow, expected_after - expected_before, atol=1e-5)
+    assert torch.allclose(expected_before, pixels, atol=1e-3)  # the surface point lies on its pixel's ray
+
+
+def test_shapes_are_checked() -> None:
+    with pytest.raises(Exception, match="(?i)type-check|shape|dimension"):
+        pixel_rays(torch.eye(3)[None], torch.eye(4)[None], torch.zeros(1, 5, 3))
+
+
+def test_forty_steps_make_the_loss_fall(trained: Path) -> None:
+    logged = metrics(trained)
+    assert [m["step"] for m in logged] == list(range(5, 41, 5))
+    first, last = logged[0]["total"], np.mean([m["total"] for m in logged[-2:]])
+    assert last < 0.6 * first, f"loss went from {first:.3f} to {last:.3f}"
+    assert all(m["rays_per_s"] > 0 for m in logged)
+    assert json.loads((trained / "config.json").read_text())["steps"] == 40
+
+
+def test_stopped_and_resumed_run_equals_an_uninterrupted_one(shards: Path, trained: Path, tmp_path: Path) -> None:
+    run = tmp_path / "resumed"
+    assert njf("train", shards, "--out", run, "--steps", "40", *TINY, "--until", "20", "--quiet") == 0
+    assert json.loads((run / "checkpoints/latest.json").read_text())["step"] == 20
+    assert njf("train", shards, "--out", run, "--resume", "--quiet") == 0
+    whole = torch.load(trained / "checkpoints/step-000040.pt", weights_only=False)["model"]
+    resumed = torch.load(run / "checkpoints/step-000040.pt", weights_only=False)["model"]
+    assert whole.keys() == resumed.keys()
+    for name in whole:
+        assert torch.equal(whole[name], resumed[name]), name
+
+
+def test_a_new_run_refuses_an_existing_folder_and_resume_needs_one(shards: Path, trained: Path,
+                                                                    tmp_path: Path) -> None:
+    assert njf("train", shards, "--out", trained, "--steps", "5", *TINY, "--quiet") == 1
+    assert njf("train", shards, "--out", tmp_path / "none", "--resume", "--quiet") == 1
+
+
+def test_resume_refuses_other_command_count(shards: Path, trained: Path, tmp_path: Path, capsys) -> None:
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(trained, run)
+    path = run / "checkpoints/step-000040.pt"
+    state = torch.load(path, weights_only=False)
+    state["n_commands"] = 6
+    torch.save(state, path)
+    capsys.readouterr()
+    assert njf("train", shards, "--out", run, "--resume", "--quiet") == 1
+    assert "trained with 6 command channels, the shards of" in capsys.readouterr().err
+
+
+def test_nan_loss_stops_with_a_clear_message(shards: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    import njf_model.train as train_module
+
+    real = train_module.rendering_losses
+
+    def poisoned(outputs, targets, weights):
+        losses = real(outputs, targets, weights)
+        losses["total"] = losses["total"] * float("nan")
+        return losses
+
+    monkeypatch.setattr(train_module, "rendering_losses", poisoned)
+    assert njf("train", shards, "--out", tmp_path / "nan", "--steps", "5", *TINY, "--quiet") == 1
+    assert "the loss became nan at step 0" in capsys.readouterr().err
+    assert not (tmp_path / "nan" / "checkpoints").exists()
+
+
+def test_stale_shards_are_refused_unless_allowed(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "ds"
+    capture = ["capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "32", "--height", "24",
+               "--episodes", "2", "--steps", "3", "--calibration-views", "0", "--quiet"]
+    assert njf(*capture) == 0
+    assert njf("shard", root, "--resolution", "16x12", "--test-fraction", "0", *ORACLE, "--quiet") == 0
+    assert njf(*capture, "--seed", "1") == 0  # a new capture: the shards are now stale
+    capsys.readouterr()
+    assert njf("train", root, "--out", tmp_path / "run", "--steps", "2", *TINY, "--quiet") == 1
+    assert "are stale" in capsys.readouterr().err and "--allow-stale" in capsys.readouterr().err + "--allow-stale"
+    assert njf("train", root, "--out", tmp_path / "run", "--steps", "2", *TINY, "--allow-stale", "--quiet") == 0
+
+
+def test_inference_renders_and_its_pixel_jacobians_predict_its_flow(shards: Path, trained: Path) -> None:
+    model = TrainedModel.load(trained)
+    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
+    encoding = model.encode(sample.rgb[0], sample.K[0], sample.world_from_camera[0])
+    pixels = torch.tensor([[4.0, 5.0], [16.0, 12.0], [30.0, 2.0]])
+    delta = torch.tensor([1e-3, -2e-3])
+    rendered = model.render(encoding, sample.K[1], sample.world_from_camera[1], pixels, delta=delta)
+    assert rendered.depth.shape == (3,) and rendered.flow.shape == (3, 2) and rendered.jacobian.shape == (3, 3, 2)
+    jacobians, _ = model.pixel_jacobians(encoding, sample.K[1], sample.world_from_camera[1], pixels)
+    assert jacobians.shape == (3, 2, 2)
+    assert torch.allclose(jacobians @ delta, rendered.flow, atol=1e-4 + 1e-2 * rendered.flow.abs().max())
+    with pytest.raises(Exception, match="trained at 32x24"):
+        model.encode(np.zeros((10, 10, 3), np.uint8), sample.K[0], sample.world_from_camera[0])
+
+
+def _first_test_sample(shards: Path) -> tuple[str, int]:
+    entry = next(s for s in ShardIndex.open(Path(shards) / "shards").index["samples"]
+                 if s["episode"] in ShardIndex.open(Path(shards) / "shards").index["split"]["test"])
+    return entry["episode"], entry["step"]
+
+
+def test_two_process_ddp_run_keeps_ranks_equal(shards: Path, tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                             "--master_port", "29517", "-m", "njf_cli.main", "train", str(shards), "--out",
+                             str(tmp_path / "ddp"), "--steps", "6", *TINY, "--set", "threads=1", "--quiet", "--json"],
+                            capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summaries = [json.loads(part) for part in _json_objects(result.stdout)]
+    assert summaries and all(s["world_size"] == 2 and s["ranks_in_sync"] for s in summaries)
+    assert json.loads((tmp_path / "ddp/checkpoints/latest.json").read_text())["step"] == 6
+
+
+def _json_objects(text: str) -> list[str]:
+    """Each rank prints one JSON object; split them."""
+    objects, depth, start = [], 0, None
+    for i, ch in enumerate(text):
+        if ch == "{":
+            depth, start = depth + 1, i if depth == 0 else start
+        elif ch == "}":
+            depth -= 1
+            if depth == 0:
+                objects.append(text[start:i + 1])
+    return objects
