@@ -90,7 +90,33 @@ def open_frames(dataset, episode: str, params) -> EpisodeFrames:
     return EpisodeFrames(source(params["camera_source"]), source(params["flow_source"]), source(params["mask_source"]))
 
 
+class CalibratedCameras:
+    """Cameras as `njf calibrate` solved them (calibration/cameras.json)."""
+
+    def __init__(self, root: Path):
+        from njf_data.calibration.stage import CAMERAS_FILE, CAMERAS_SCHEMA  # the calibrate stage owns the file
+        from njf_data.jsonio import read_json
+
+        document = read_json(root / CAMERAS_FILE, CAMERAS_SCHEMA)
+        self._cameras = {c["id"]: c for c in document["cameras"]}
+        missing = [m["id"] for m in document.get("missing_cameras", [])]
+        self._missing = missing
+        for camera in document["cameras"]:
+            if np.any(np.abs(camera["distortion"]) > 1e-6):
+                raise StageError(f"camera {camera['id']} has lens distortion {camera['distortion']}; njf shard does "
+                                 "not undistort yet: calibrate without --refine-intrinsics or undistort the capture")
+
+    def camera(self, camera_id: str) -> tuple[np.ndarray, np.ndarray]:
+        if camera_id not in self._cameras:
+            raise StageError(f"camera {camera_id} was not calibrated (left out: {', '.join(self._missing) or 'none'}); "
+                             "recalibrate with every camera, or capture without it")
+        c = self._cameras[camera_id]
+        return np.asarray(c["K"], dtype=np.float64), np.asarray(c["world_from_camera"], dtype=np.float64)
+
+
 def _open_source(dataset, episode: str, name: str):
     if name == GROUNDTRUTH:
         return GroundTruthFrames(dataset.root, episode)
+    if name == "calibration":
+        return CalibratedCameras(dataset.root)
     raise StageError(f"source {name!r} cannot be read yet by njf shard")
