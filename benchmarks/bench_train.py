@@ -1,0 +1,70 @@
+"""Training throughput and memory at the defaults: rays per second and peak RSS.
+
+    python benchmarks/bench_train.py DATASET [--steps 30] [--threads 2] [--set KEY=VALUE ...]
+
+DATASET must have shards (njf shard). Trains a throwaway run for --steps steps (the first
+three are warm-up and not timed) and prints JSON with the machine named.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from machine import machine  # noqa: E402
+
+from njf_model.config import load_config, to_json  # noqa: E402
+from njf_model.train import train  # noqa: E402
+
+
+class Timer:
+    """A progress sink that records when each logged step finished."""
+
+    def __init__(self):
+        self.times: list[tuple[int, float]] = []
+
+    def start(self, step, end):
+        pass
+
+    def update(self, step, record):
+        self.times.append((step, time.perf_counter()))
+
+    def finish(self):
+        pass
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset")
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+    args = parser.parse_args()
+    config = load_config(None, [f"steps={args.steps}", "log_every=1", f"checkpoint_every={10 ** 9}",
+                                f"threads={args.threads}", *args.overrides])
+    timer = Timer()
+    with tempfile.TemporaryDirectory() as tmp:
+        train(args.dataset, Path(tmp) / "run", config, allow_stale=True, progress=timer)
+    (first_step, first), (last_step, last) = timer.times[2], timer.times[-1]
+    rays = config.batch_size * config.rays_per_image * (last_step - first_step)
+    print(json.dumps({
+        "benchmark": "train_throughput", "machine": machine(), "threads": args.threads,
+        "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
+        "rays_per_step": config.batch_size * config.rays_per_image,
+        "samples_per_ray": config.coarse_samples + config.fine_samples,
+        "seconds_per_step": round((last - first) / (last_step - first_step), 4),
+        "rays_per_s": round(rays / (last - first)),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+        "config": to_json(config)}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
