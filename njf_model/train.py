@@ -92,7 +92,9 @@ def scene_bounds(index: dict, config: TrainConfig) -> tuple[float, float, float,
     if robot is None and (config.near_m is None or config.far_m is None):
         raise NjfError("the shards have no valid robot depth to set near/far from; give --set near_m=... far_m=...")
     near = config.near_m if config.near_m is not None else max(0.02, 0.8 * robot["min"][0])
-    far = config.far_m if config.far_m is not None else 1.25 * robot["max"][0]
+    # A few mask pixels at silhouettes carry the background's depth; three sigmas ignore them.
+    farthest = min(robot["max"][0], robot["mean"][0] + 3 * robot["std"][0])
+    far = config.far_m if config.far_m is not None else 1.1 * farthest
     if not 0 < near < far:
         raise NjfError(f"near {near} and far {far} must satisfy 0 < near < far")
     typical = robot["mean"][0] if robot else (near + far) / 2
