@@ -18,15 +18,14 @@ says so.
 
 from __future__ import annotations
 
-import io
 import json
-import zipfile
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from njf_data.jsonio import validate
+from njf_data.npz import save_npz
 from njf_data.sim.groundtruth import Markers, marker_jacobian, robot_flow
 from njf_data.sim.rig import Camera
 from njf_data.sim.robot import SimRobot
@@ -51,22 +50,6 @@ def cameras_json(cameras: list[Camera], board_spec: dict | None) -> dict:
     return {"world_frame": "board", "board": board_spec,
             "cameras": [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist(),
                          "world_from_camera": c.world_from_camera.tolist()} for c in cameras]}
-
-
-def save_npz(path: Path, **arrays: np.ndarray) -> None:
-    """A compressed .npz (np.load reads it) whose bytes depend only on the arrays.
-
-    numpy's own savez stamps each member with the current time; a fixed stamp keeps
-    reruns byte-identical, which resuming a capture relies on.
-    """
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
-        for name, array in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with archive.open(info, "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
-    path.write_bytes(buffer.getvalue())
 
 
 class GroundTruthRecorder:

@@ -1,0 +1,98 @@
+"""Dense optical flow backends: ``estimate(rgb_t, rgb_t1) -> (H, W, 2)`` forward flow in pixels.
+
+- ``dis`` (default): OpenCV's Dense Inverse Search. Presets ``ultrafast``, ``fast`` and
+  ``medium`` are OpenCV's; ``fine`` (the default) is ``medium`` refined down to the full
+  resolution (finest scale 0), measured the most accurate here (docs/motion.md).
+- ``farneback``: OpenCV's polynomial-expansion flow, a slower classical alternative.
+- ``raft``: torchvision's RAFT with a local weights file (see :mod:`njf_data.motion.raft`).
+- ``groundtruth``: the sim's exact robot flow, an *oracle* for upper-bound experiments; it
+  reads ``groundtruth/`` and is marked as such in the stage record.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import cv2
+import numpy as np
+
+from njf_data.errors import NjfError
+
+FLOW_METHODS = ("dis", "farneback", "raft", "groundtruth")
+ORACLE_METHODS = ("groundtruth",)
+DEFAULT_METHOD = "dis"
+DEFAULT_DIS_PRESET = "fine"
+
+# OpenCV's presets, plus "fine": medium with its finest pyramid level at full resolution.
+DIS_PRESETS: dict[str, tuple[int, dict[str, int]]] = {
+    "ultrafast": (cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, {}),
+    "fast": (cv2.DISOPTICAL_FLOW_PRESET_FAST, {}),
+    "medium": (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, {}),
+    "fine": (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, {"FinestScale": 0}),
+}
+
+FlowEstimator = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+
+
+def dis_estimator(preset: str = DEFAULT_DIS_PRESET) -> FlowEstimator:
+    if preset not in DIS_PRESETS:
+        raise NjfError(f"unknown DIS preset {preset!r}; choose one of {', '.join(DIS_PRESETS)}")
+    base, settings = DIS_PRESETS[preset]
+    dis = cv2.DISOpticalFlow_create(base)
+    for name, value in settings.items():
+        getattr(dis, f"set{name}")(value)
+
+    def estimate(rgb_t: np.ndarray, rgb_t1: np.ndarray) -> np.ndarray:
+        return dis.calc(gray(rgb_t), gray(rgb_t1), None).astype(np.float32)
+
+    return estimate
+
+
+def farneback_estimator() -> FlowEstimator:
+    def estimate(rgb_t: np.ndarray, rgb_t1: np.ndarray) -> np.ndarray:
+        # pyramid scale 0.5, 5 levels, window 15, 5 iterations, polynomial n 5 / sigma 1.1
+        return cv2.calcOpticalFlowFarneback(gray(rgb_t), gray(rgb_t1), None, 0.5, 5, 15, 5, 5, 1.1,
+                                            cv2.OPTFLOW_FARNEBACK_GAUSSIAN).astype(np.float32)
+
+    return estimate
+
+
+def flow_params(method: str, preset: str | None = None, raft_weights: str | None = None,
+                raft_model: str = "large") -> dict[str, Any]:
+    """The stage parameters of a method, checked; what they hold is what the stage key hashes."""
+    if method not in FLOW_METHODS:
+        raise NjfError(f"unknown flow method {method!r}; choose one of {', '.join(FLOW_METHODS)}")
+    params: dict[str, Any] = {"method": method, "oracle": method in ORACLE_METHODS}
+    if method == "dis":
+        preset = preset or DEFAULT_DIS_PRESET
+        if preset not in DIS_PRESETS:
+            raise NjfError(f"unknown DIS preset {preset!r}; choose one of {', '.join(DIS_PRESETS)}")
+        params["preset"] = preset
+    elif preset is not None:
+        raise NjfError(f"--preset is for --method dis only, not {method}")
+    if method == "raft":
+        from njf_data.motion.raft import raft_params
+
+        params.update(raft_params(raft_weights, raft_model))
+    elif raft_weights is not None:
+        raise NjfError(f"--raft-weights is for --method raft only, not {method}")
+    return params
+
+
+def make_estimator(params: Mapping[str, Any]) -> FlowEstimator:
+    """The estimator the parameters name (not for ``groundtruth``, which reads files)."""
+    method = params["method"]
+    if method == "dis":
+        return dis_estimator(params["preset"])
+    if method == "farneback":
+        return farneback_estimator()
+    if method == "raft":
+        from njf_data.motion.raft import raft_estimator
+
+        return raft_estimator(params)
+    raise ValueError(f"flow method {method!r} has no image estimator")

@@ -1,0 +1,185 @@
+"""`njf extract-flow`, `njf track` and `njf eval-motion` on the finger sim, scored against ground truth."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from njf_cli.main import main
+from njf_data.dataset import Dataset
+from njf_data.motion.evaluate import tapvid_counts, tapvid_metrics
+from njf_data.motion.storage import FLOW_PX_PER_UNIT, Tracks, read_flow, write_flow
+from njf_data.stages import read_record
+from njf_data.validate import validate_dataset
+
+FINGER = ["--robot", "finger", "--cameras", "3", "--width", "128", "--height", "96", "--calibration-views", "0"]
+
+
+def njf(capsys, *args) -> tuple[int, str, str]:
+    capsys.readouterr()  # drop what earlier commands printed
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return exit_info.value.code, out, err
+
+
+def _run(*args) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    assert exit_info.value.code == 0, args
+
+
+@pytest.fixture(scope="module")
+def motion_dataset(tmp_path_factory) -> Dataset:
+    """Finger sim, 2 episodes of 6 steps, with flow, masks and tracks (the defaults)."""
+    root = tmp_path_factory.mktemp("motion") / "finger"
+    _run("capture", "sim", root, *FINGER, "--episodes", "2", "--steps", "6", "--quiet")
+    for stage in ("extract-flow", "segment", "track"):
+        _run(stage, root, "--quiet")
+    return Dataset.open(root)
+
+
+def evaluation(capsys, root: Path) -> dict:
+    code, out, err = njf(capsys, "eval-motion", root, "--json")
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_outputs_validate_and_have_the_documented_shapes(motion_dataset: Dataset) -> None:
+    report = validate_dataset(motion_dataset.root)
+    assert report.ok, report.problems
+    for episode in motion_dataset.manifest.episodes_of("robot"):
+        for camera in motion_dataset.manifest.camera_ids:
+            with np.load(motion_dataset.path(f"flow/{episode.id}/{camera}.npz")) as f:
+                assert f["flow"].shape == (6, 96, 128, 2) and f["flow"].dtype == np.int16
+                assert float(f["px_per_unit"]) == FLOW_PX_PER_UNIT
+            tracks = Tracks.load(motion_dataset.path(f"tracks/{episode.id}/{camera}.npz"))
+            n = len(tracks.query_xy)
+            assert tracks.positions.shape == (n, 7, 2) and tracks.visible.shape == (n, 7)
+            assert tracks.visible[:, 0].all() and (tracks.query_frame == 0).all()
+    record = read_record(motion_dataset, "extract-flow")
+    assert record.params["method"] == "dis" and record.params["oracle"] is False
+
+
+def test_flow_tracks_and_masks_meet_the_measured_bounds(capsys, motion_dataset: Dataset) -> None:
+    report = evaluation(capsys, motion_dataset.root)
+    assert report["flow_oracle"] is False
+    # Measured here (128x96, defaults): robot EPE 0.48 px, all pixels 0.039 px, outliers 2.9 %,
+    # track PA 0.94, occlusion accuracy 0.99, mask IoU 0.74 (0.59 in cam00, which sees the finger end-on).
+    assert report["flow_epe_robot_px"] < 0.8
+    assert report["flow_epe_all_px"] < 0.08
+    assert report["flow_outlier_rate_robot"] < 0.08
+    assert report["track_position_accuracy"] > 0.85
+    assert report["track_occlusion_accuracy"] > 0.9
+    assert report["mask_iou"] > 0.62
+    assert set(report["per_camera"]) == {"cam00", "cam01", "cam02"}
+
+
+def test_groundtruth_oracle_is_exact_and_marked(tmp_path: Path, capsys, motion_dataset: Dataset) -> None:
+    root = tmp_path / "oracle"
+    _run("capture", "sim", root, *FINGER, "--episodes", "1", "--steps", "3", "--quiet")
+    code, out, _ = njf(capsys, "extract-flow", root, "--method", "groundtruth", "--json")
+    assert code == 0 and json.loads(out)["params"]["oracle"] is True
+    record = read_record(Dataset.open(root), "extract-flow")
+    assert record.params["oracle"] is True and all(u["info"]["oracle"] for u in record.units.values())
+    report = evaluation(capsys, root)
+    assert report["flow_oracle"] is True
+    assert report["flow_epe_robot_px"] < 1 / 64 + 1e-6  # only the storage's quantisation
+
+
+def test_raft_without_torchvision_or_weights_is_one_line(tmp_path: Path, capsys, motion_dataset: Dataset) -> None:
+    code, out, err = njf(capsys, "extract-flow", motion_dataset.root, "--method", "raft")
+    assert code == 1 and out == ""
+    assert err.count("\n") == 1 and err.startswith("error: --method raft needs")
+    assert "torchvision" in err and "--raft-weights" in err
+
+
+def test_groundtruth_on_a_dataset_without_truth_is_refused(dataset, capsys) -> None:
+    code, _, err = njf(capsys, "extract-flow", dataset.root, "--method", "groundtruth")
+    assert code == 1 and "oracle" in err and err.count("\n") == 1
+
+
+def test_track_needs_segment_first(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "bare"
+    _run("capture", "sim", root, *FINGER, "--episodes", "1", "--steps", "2", "--quiet")
+    code, _, err = njf(capsys, "track", root)
+    assert code == 1 and "extract-flow" in err and err.count("\n") == 1
+
+
+def test_given_queries_are_tracked_backwards_and_forwards(tmp_path: Path, capsys, motion_dataset: Dataset) -> None:
+    tracks = Tracks.load(motion_dataset.path("tracks/episode-0000/cam01.npz"))
+    middle = tracks.positions[:5, 3]  # sampled points as they are at frame 3
+    queries = tmp_path / "queries.json"
+    queries.write_text(json.dumps({"cam01": [[3, float(x), float(y)] for x, y in middle]}))
+    code, _, err = njf(capsys, "track", motion_dataset.root, "--queries", queries, "--quiet")
+    assert code == 0, err
+    given = Tracks.load(motion_dataset.path("tracks/episode-0000/cam01.npz"))
+    assert (given.query_frame == 3).all() and given.positions.shape == (5, 7, 2)
+    # Tracked back to frame 0 they land near where the sampled tracks started.
+    assert np.median(np.linalg.norm(given.positions[:, 0] - tracks.positions[:5, 0], axis=1)) < 2.0
+    _run("track", motion_dataset.root, "--quiet")  # back to the defaults for the other tests
+
+
+def test_flow_storage_round_trip_is_within_quantisation(tmp_path: Path) -> None:
+    flow = np.random.default_rng(0).normal(0, 30, (2, 5, 7, 2)).astype(np.float32)
+    write_flow(tmp_path / "f.npz", flow)
+    first = (tmp_path / "f.npz").read_bytes()
+    assert np.abs(read_flow(tmp_path / "f.npz") - flow).max() <= FLOW_PX_PER_UNIT / 2 + 1e-6
+    write_flow(tmp_path / "f.npz", flow)
+    assert (tmp_path / "f.npz").read_bytes() == first  # no timestamps in the zip
+
+
+def test_tapvid_metrics_exact_values() -> None:
+    true = np.zeros((2, 3, 2))
+    pred = true.copy()
+    pred[1, 2] = [3.0, 0.0]  # 3 px off: within 4, 8, 16 px only
+    visible = np.ones((2, 3), bool)
+    scored = np.ones((2, 3), bool)
+    scored[:, 0] = False  # the query frame
+    metrics = tapvid_metrics(tapvid_counts(pred, visible, true, visible, scored))
+    assert metrics["track_position_accuracy"] == pytest.approx((0.75 + 0.75 + 1 + 1 + 1) / 5)
+    assert metrics["track_occlusion_accuracy"] == 1.0
+    assert metrics["track_average_jaccard"] == pytest.approx((3 / 5 + 3 / 5 + 1 + 1 + 1) / 5)
+
+
+def _outputs(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted((root / "flow").rglob("*.npz"))}
+
+
+def test_killed_extract_flow_resumes_to_the_same_bytes(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "kill"
+    _run("capture", "sim", root, *FINGER, "--episodes", "4", "--steps", "4", "--quiet")
+    _run("extract-flow", root, "--method", "farneback", "--quiet")
+    whole = _outputs(root)
+    assert len(whole) == 12
+    record_path = root / ".njf/stages/extract-flow.json"
+    proc = subprocess.Popen([sys.executable, "-m", "njf_cli.main", "extract-flow", str(root), "--method",
+                             "farneback", "--force", "--quiet"],
+                            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    deadline = time.monotonic() + 60
+    killed_partial = False
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            record = json.loads(record_path.read_text())
+        except (OSError, ValueError):
+            continue
+        if not record["complete"] and len(record["units"]) >= 2:
+            proc.send_signal(signal.SIGKILL)
+            killed_partial = True
+            break
+        time.sleep(0.01)
+    proc.wait()
+    if killed_partial:
+        code, out, _ = njf(capsys, "status", root, "--json")
+        assert next(s for s in json.loads(out) if s["stage"] == "extract-flow")["state"] == "partial"
+    code, out, _ = njf(capsys, "extract-flow", root, "--method", "farneback", "--json")
+    assert code == 0
+    assert _outputs(root) == whole
