@@ -187,3 +187,26 @@ def test_scaled_intrinsics_project_points_to_the_scaled_pixel() -> None:
     np.testing.assert_allclose(small, (full + 0.5) * 0.2 - 0.5)
     with pytest.raises(ValueError, match="changes the aspect ratio"):
         resample.scale_factor((640, 480), (128, 128))
+
+
+def test_estimated_flow_and_masks_feed_the_shards(tmp_path: Path, capsys) -> None:
+    from njf_data.motion.storage import flow_file, mask_file, read_flow, read_masks
+    from njf_data.stages import dataset_status
+
+    root = tmp_path / "ds"
+    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "32", "--height", "24",
+               "--episodes", "2", "--steps", "3", "--calibration-views", "0", "--quiet") == 0
+    assert njf("extract-flow", root, "--quiet") == 0 and njf("segment", root, "--quiet") == 0
+    assert njf("shard", root, "--resolution", "16x12", "--test-fraction", "0", "--camera-source", "groundtruth",
+               "--quiet") == 0
+    index = ShardIndex.open(root / "shards")
+    assert index.index["sources"]["flow"] == "extract-flow" and index.index["sources"]["mask"] == "segment"
+    assert {"extract-flow", "segment"} <= set(index.index["inputs"])
+    sample = index.read("episode-0001", 2)
+    stored_flow = read_flow(root / flow_file("episode-0001", "cam01"))[2]
+    np.testing.assert_allclose(sample.flow[1], resample.resize_flow(stored_flow, (16, 12)).astype(np.float16), atol=1e-3)
+    stored_mask = read_masks(root / mask_file("episode-0001", "cam01"))[2]
+    np.testing.assert_array_equal(sample.mask[1], resample.resize_nearest(stored_mask, (16, 12)))
+    assert njf("extract-flow", root, "--method", "farneback", "--quiet") == 0
+    status = {s.name: s for s in dataset_status(Dataset.open(root))}
+    assert status["shard"].state == "stale" and status["segment"].state == "stale"

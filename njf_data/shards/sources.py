@@ -114,9 +114,40 @@ class CalibratedCameras:
         return np.asarray(c["K"], dtype=np.float64), np.asarray(c["world_from_camera"], dtype=np.float64)
 
 
+class EstimatedFrames:
+    """Flow from `njf extract-flow` and masks from `njf segment`, loaded per camera on first use.
+
+    Flow stays in its stored int16 units until a step is asked for, so an episode's flow for
+    every camera takes half the memory of float32.
+    """
+
+    def __init__(self, root: Path, episode: str):
+        self.root, self.episode = root, episode
+        self._flow: dict[str, tuple[np.ndarray, float]] = {}
+        self._masks: dict[str, np.ndarray] = {}
+
+    def flow(self, camera_id: str, step: int) -> np.ndarray:
+        from njf_data.motion.storage import flow_file, require_file
+
+        if camera_id not in self._flow:
+            path = require_file(self.root / flow_file(self.episode, camera_id), "optical flow", "njf extract-flow")
+            with np.load(path) as f:
+                self._flow[camera_id] = (f["flow"], float(f["px_per_unit"]))
+        units, px_per_unit = self._flow[camera_id]
+        return units[step].astype(np.float32) * np.float32(px_per_unit)
+
+    def mask(self, camera_id: str, step: int) -> np.ndarray:
+        from njf_data.motion.storage import mask_file, read_masks, require_file
+
+        if camera_id not in self._masks:
+            path = require_file(self.root / mask_file(self.episode, camera_id), "robot masks", "njf segment")
+            self._masks[camera_id] = read_masks(path)
+        return self._masks[camera_id][step]
+
+
 def _open_source(dataset, episode: str, name: str):
     if name == GROUNDTRUTH:
         return GroundTruthFrames(dataset.root, episode)
     if name == "calibration":
         return CalibratedCameras(dataset.root)
-    raise StageError(f"source {name!r} cannot be read yet by njf shard")
+    return EstimatedFrames(dataset.root, episode)  # "extract-flow" and "segment", validated by source_stages
