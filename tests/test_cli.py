@@ -142,3 +142,14 @@ def test_installed_console_script(tmp_path: Path) -> None:
     assert result.returncode == 1
     assert result.stderr.strip().startswith("error: ") and "is not valid JSON" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_missing_topic_is_one_line(tmp_path: Path, capsys) -> None:
+    from conftest import camera_infos, write_episode
+    from test_capture_io import _WriterWithoutDepthOfCam01
+
+    dataset = make_dataset(tmp_path / "ds", observations=2)
+    write_episode(dataset.path("capture/episode-0000.mcap"), camera_infos(2), 2,
+                  writer_class=_WriterWithoutDepthOfCam01)
+    code, _, err = run_njf(capsys, "validate", str(dataset.root))
+    assert_one_line_error(code, err, "topic /camera/cam01/depth is missing")
