@@ -1,0 +1,87 @@
+"""Closed-loop rate: one control step's latency at 128x96 with 200 tracked points.
+
+Times what the loop does per step (njf_model.closed_loop / control): locating the tracked points
+in the live frame (forward and backward DIS flow at ``--track-scale`` times the model's
+resolution), encoding the frame, rendering the points' surface Jacobians (depth-guided after the
+first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
+stand in for the camera and the robot, are not timed. With ``--run`` a trained run is timed;
+otherwise a field of the default configuration with untrained weights (the same cost).
+
+    PYTHONPATH=. python benchmarks/bench_control.py [--run RUN] [--points 200] [--threads 1]
+
+Prints one JSON object naming the machine and its load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from bench_inference import default_model  # noqa: E402
+from machine import machine  # noqa: E402
+from njf_data.motion.flow import dis_estimator  # noqa: E402
+from njf_data.motion.tracking import track_points  # noqa: E402
+from njf_model.control import ControlParams, JacobianController  # noqa: E402
+from njf_model.inference import TrainedModel  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path)
+    parser.add_argument("--points", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--track-scale", type=float, default=2.5)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96)
+    width, height = model.resolution
+    tw, th = int(width * args.track_scale), int(height * args.track_scale)
+    rng = np.random.default_rng(0)
+    K = np.array([[width * 1.2, 0, (width - 1) / 2], [0, width * 1.2, (height - 1) / 2], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[2, 3] = -(model.near + model.far) / 2
+    controller = JacobianController(model, K, pose, ControlParams())
+    flow = dis_estimator()
+    frame = rng.integers(0, 256, (th, tw, 3), dtype=np.uint8)
+    reference = np.roll(frame, 2, axis=1)
+    points = rng.uniform([0, 0], [width - 1, height - 1], (args.points, 2))
+    u = np.zeros(len(model.command_names))
+    times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
+    for step in range(args.steps + 1):
+        image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+        start = time.perf_counter()
+        gray, gray_ref = frame[..., 0], reference[..., 0]
+        zeros = np.zeros(args.points, np.int32)
+        queries = (points * args.track_scale).astype(np.float32)
+        forward = track_points(np.stack([gray_ref, gray]), flow(reference, frame)[None], zeros, queries)
+        track_points(np.stack([gray, gray_ref]), flow(frame, reference)[None], zeros, forward.positions[:, 1])
+        t_track = time.perf_counter() - start
+        out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u)
+        if step == 0:
+            continue  # the first step renders every ray coarse-to-fine; later ones are depth-guided
+        times["track"].append(t_track)
+        for name, seconds in out.timings_s.items():
+            times[name].append(seconds)
+        times["total"].append(t_track + sum(out.timings_s.values()))
+    median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
+    print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
+                      "threads": args.threads, "resolution": [width, height], "track_resolution": [tw, th],
+                      "points": args.points, "run": str(args.run) if args.run else None,
+                      "median_ms": median_ms, "loop_hz": 1000.0 / median_ms["total"],
+                      "model_hz": 1000.0 / (median_ms["encode"] + median_ms["render"] + median_ms["solve"])},
+                     indent=2))
+
+
+if __name__ == "__main__":
+    main()

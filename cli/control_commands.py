@@ -1,0 +1,117 @@
+"""`njf control` and `njf eval-control`: closed-loop control from one camera in the sim."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from njf_cli.common import AppContext, json_option, print_json
+
+run_argument = click.argument("run", type=click.Path(path_type=Path, file_okay=False, exists=True))
+
+
+def control_options(func):
+    """Options both commands share."""
+    options = [
+        click.option("--task", "task", required=True,
+                     help="A bundled task (square, mit, poses, or a file stem like poppy-square) or a task JSON."),
+        click.option("--camera", help="The control camera's id in the dataset's rig [default: the task's]."),
+        click.option("--dataset", type=click.Path(path_type=Path, file_okay=False),
+                     help="The dataset the run was trained on (default: the one model.json names)."),
+        click.option("--method", type=click.Choice(["dls", "gradient"]), default="dls",
+                     help="Solver: damped least squares on the command bounds, or the paper's gradient method."),
+        click.option("--targets", type=click.Choice(["2d", "3d"]), help="Image or world targets [default: the task's]."),
+        click.option("--max-steps", type=click.IntRange(min=1), help="Step limit [default: the task's]."),
+        click.option("--damping", type=click.FloatRange(min=0), default=0.02, help="Damping relative to JᵀJ."),
+        click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
+                     help="Largest command change per channel per step (normalised)."),
+        click.option("--out", type=click.Path(path_type=Path, file_okay=False),
+                     help="Folder for the metrics JSON, plots and contact sheet (default: RUN/control)."),
+        click.option("--quiet", is_flag=True, help="No progress output."),
+        json_option,
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _run(run, task, camera, dataset, method, targets, max_steps, damping, max_step, out, quiet, as_json,
+         scenarios, controllers):
+    from njf_model.control import ControlParams
+    from njf_model.control_eval import control, write_pictures
+
+    def progress(scenario, name, summary):
+        if not quiet and not as_json:
+            click.echo(f"{scenario} {name}: {summary['steps']} steps, final marker error "
+                       f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
+
+    params = ControlParams(method=method, damping=damping, max_step=max_step)
+    document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
+                                 controllers=controllers, params=params, max_steps=max_steps, targets=targets,
+                                 progress=progress)
+    paths = write_pictures(document, pictures, out or run / "control")
+    return document, paths
+
+
+def _table(document: dict) -> Table:
+    table = Table(title=f"{document['task']} on {document['robot']} from {document['camera']} "
+                        f"(checkpoint {document['checkpoint_step']})")
+    for column in ("scenario", "controller", "final marker mm", "tip mm", "joints deg", "steps", "stop",
+                   "ref steps", "Hz"):
+        table.add_column(column)
+    for scenario, entry in document["scenarios"].items():
+        for name, r in (("njf", entry), ("broyden", entry.get("baseline"))):
+            if not r or "steps" not in r:
+                continue
+            joints = r["final_joint_error_deg"]
+            table.add_row(scenario, name, f"{r['final_marker_error_mm']:.2f}", f"{r['final_tip_error_mm']:.2f}",
+                          "-" if joints is None else f"{joints:.2f}", str(r["steps"]), r["stop_reason"],
+                          f"{r['reference_steps_done']}/{r['reference_steps']}",
+                          "-" if r["loop_hz"] is None else f"{r['loop_hz']:.1f}")
+    return table
+
+
+@click.command("control")
+@run_argument
+@control_options
+@click.pass_obj
+def control_command(app: AppContext, run: Path, **options) -> None:
+    """Run RUN's controller in closed loop on a task in the sim, from one camera."""
+    document, paths = _run(run, **options, scenarios=("clean",), controllers=("njf",))
+    if options["as_json"]:
+        print_json(document)
+        return
+    app.console.print(_table(document))
+    app.console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+
+
+@click.command("eval-control")
+@run_argument
+@control_options
+@click.option("--scenarios", default="clean,occluded,background", show_default=True,
+              help="Comma-separated: clean, occluded (posts between camera and robot), background (another table).")
+@click.option("--no-baseline", is_flag=True, help="Skip the Broyden baseline.")
+@click.pass_obj
+def eval_control(app: AppContext, run: Path, scenarios: str, no_baseline: bool, **options) -> None:
+    """Measure RUN's closed-loop control on a task (Extended Data Table 1) beside the Broyden baseline."""
+    from njf_model.closed_loop import SCENARIOS
+
+    chosen = tuple(s.strip() for s in scenarios.split(",") if s.strip())
+    unknown = [s for s in chosen if s not in SCENARIOS]
+    if unknown or not chosen:
+        raise click.BadParameter(f"unknown scenario(s) {', '.join(unknown)}; choose from {', '.join(SCENARIOS)}",
+                                 param_hint="--scenarios")
+    controllers = ("njf",) if no_baseline else ("njf", "broyden")
+    document, paths = _run(run, **options, scenarios=chosen, controllers=controllers)
+    if options["as_json"]:
+        print_json(document)
+        return
+    app.console.print(_table(document))
+    app.console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+
+
+def register(group: click.Group) -> None:
+    group.add_command(control_command)
+    group.add_command(eval_control)

@@ -1,0 +1,346 @@
+"""The closed loop in the sim: the one place that joins the controller with the simulator.
+
+    world = SimWorld.for_run(model, dataset, camera, scenario)     # the robot and one camera
+    reference = make_reference(world, task, model)                # the "teleoperated" video, tracked
+    result = run_loop(world, reference, model, task, "njf")        # or "broyden"
+
+The reference: the task's scripted command sequence (standing in for teleoperation) executed in
+the sim and seen by the control camera. Its points are the tracker's: a grid of queries on its
+first frame chained through its frames with DIS flow (:func:`njf_data.motion.tracking.track_points`),
+kept where the robot moves. At run time the current position of every reference point is found
+by tracking it from the current reference frame into the live frame (forward flow, checked by
+tracking back: a point that does not return within ``fb_px`` is not visible), so the desired
+motion never accumulates chaining drift. The loop first brings the robot to the reference's first
+frame, then advances one reference step whenever the RMS desired motion is under the task's
+``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``.
+
+Images: the sim renders the rig camera at the capture resolution; the model sees it resized to the
+run's resolution (K scaled exactly); tracking runs at ``track_scale`` times that resolution and
+every position, threshold and Jacobian is in pixels of the run's resolution. Markers and joint
+positions are read from the sim for evaluation only; the controllers never see them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from njf_data.commands import denormalize  # noqa: E402
+from njf_data.errors import NjfError  # noqa: E402
+from njf_data.motion.flow import dis_estimator, gray  # noqa: E402
+from njf_data.motion.tracking import TrackParams, track_points  # noqa: E402
+from njf_data.shards.resample import resize_rgb, scale_intrinsics  # noqa: E402
+from njf_data.sim import Markers, SimRenderer, SimRobot, load_scene, make_rig  # noqa: E402
+from njf_model.broyden import BroydenController, BroydenParams  # noqa: E402
+from njf_model.control import ControlParams, JacobianController, surface_jacobians  # noqa: E402
+
+TASKS_DIR = Path(__file__).parent / "tasks"
+SCENARIOS = ("clean", "occluded", "background")
+SETTLE_S = 0.6  # sim seconds the robot gets to move after each command
+MIN_VISIBLE = 0.5  # a reference step counts as reached only while this fraction of its points is tracked
+
+
+# --- tasks -----------------------------------------------------------------------------------
+
+@dataclass
+class Task:
+    name: str
+    robot: str
+    camera: str
+    commands: np.ndarray           # (K, n) normalised, one per reference frame
+    targets: str = "2d"            # "2d": image points; "3d": the reference points lifted to the world
+    advance_px: float = 1.0
+    final_px: float = 0.3
+    max_steps: int = 150
+    points: int = 200
+    track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
+    description: str = ""
+
+    @classmethod
+    def from_json(cls, data: dict) -> Task:
+        commands = np.asarray(data["commands"], dtype=np.float64)
+        for _ in range(max(0, int(data.get("interpolate", 0)))):  # halve every interval, this many times
+            middles = (commands[:-1] + commands[1:]) / 2
+            commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
+        keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "points", "track_scale",
+                "description"}
+        return cls(commands=commands, **{k: v for k, v in data.items() if k in keys})
+
+
+def list_tasks() -> list[dict]:
+    return [json.loads(p.read_text()) | {"file": p.stem} for p in sorted(TASKS_DIR.glob("*.json"))]
+
+
+def load_task(name: str, robot: str | None = None) -> Task:
+    """A task by file path, by bundled file stem ("poppy-square") or by name for ``robot`` ("square")."""
+    path = Path(name)
+    if path.suffix == ".json" and path.is_file():
+        return Task.from_json(json.loads(path.read_text()))
+    matches = [t for t in list_tasks() if t["file"] == name or (t["name"] == name and t["robot"] in (robot, None))]
+    if not matches:
+        known = ", ".join(f"{t['name']} ({t['robot']})" for t in list_tasks())
+        raise NjfError(f"no task {name!r} for robot {robot}; bundled tasks: {known}; or give a task JSON file")
+    return Task.from_json(matches[0])
+
+
+# --- the sim side ----------------------------------------------------------------------------
+
+def _occluded_scene(robot: str, camera_index: int, count: int, width: int, height: int):
+    """The scene with two thin posts between the control camera and the robot (no collisions)."""
+    scene = load_scene(robot)
+    camera = make_rig(scene, count, width, height)[camera_index]
+    centre = (scene.bounds_min + scene.bounds_max) / 2
+    eye = camera.world_from_camera[:3, 3]
+    right = camera.world_from_camera[:3, 0]
+    size = np.linalg.norm(scene.bounds_max - scene.bounds_min)
+    spec = mujoco.MjSpec.from_file(scene.path)
+    spec.add_material(name="njf_occluder", rgba=[0.2, 0.25, 0.3, 1])
+    for offset in (-0.06, 0.1):
+        world = centre + 0.35 * (eye - centre) + offset * size * right
+        bottom, top = world - [0, 0, 0.5 * size], world + [0, 0, 0.1 * size]
+        to_mujoco = lambda p: (scene.mujoco_from_world @ np.append(p, 1))[:3]  # noqa: E731
+        spec.worldbody.add_geom(name=f"njf_occluder{len(spec.geoms)}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                fromto=[*to_mujoco(bottom), *to_mujoco(top)], size=[0.012 * size, 0, 0],
+                                material="njf_occluder", contype=0, conaffinity=0)
+    folder = Path(tempfile.mkdtemp(prefix="njf-occluded-"))
+    path = folder / Path(scene.path).name
+    path.write_text(spec.to_xml())
+    return load_scene(str(path))
+
+
+class SimWorld:
+    """The sim robot and one rig camera, as the dataset's rig placed it."""
+
+    def __init__(self, robot: str, camera: str, count: int, width: int, height: int,
+                 scenario: str = "clean", seed: int = 0):
+        if scenario not in SCENARIOS:
+            raise NjfError(f"unknown scenario {scenario!r}; choose from {', '.join(SCENARIOS)}")
+        scene = load_scene(robot)
+        ids = [c.id for c in make_rig(scene, count, width, height)]
+        if camera not in ids:
+            raise NjfError(f"camera {camera!r} is not in the rig ({', '.join(ids)})")
+        if scenario == "occluded":
+            scene = _occluded_scene(robot, ids.index(camera), count, width, height)
+        if scenario == "background":  # another table colour under the same texture
+            table = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_MATERIAL, "njf_table")
+            if table >= 0:
+                scene.model.mat_rgba[table] = [0.3, 0.45, 0.75, 1.0]
+        self.scene, self.scenario = scene, scenario
+        self.camera = make_rig(scene, count, width, height)[ids.index(camera)]
+        self.markers = Markers.for_scene(scene)
+        self.robot = SimRobot(scene, seed=seed)
+        self.renderer = SimRenderer(scene)
+        self.low, self.high = self.robot.command_low, self.robot.command_high
+        self.hinge = np.array([c.joint_type == "hinge" for c in scene.channels])
+
+    def send(self, u: np.ndarray) -> None:
+        """Command the normalised u (n,) and let the robot move for SETTLE_S (or until it settles)."""
+        self.robot.set_command(denormalize(u, self.low, self.high))
+        self.robot.settle(max_time=SETTLE_S)
+
+    def frame(self) -> np.ndarray:
+        return self.renderer.render(self.robot.data, self.camera, depth=False).rgb
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+# --- the reference ---------------------------------------------------------------------------
+
+@dataclass
+class Views:
+    """One camera frame at the two resolutions the loop uses, and the run's camera."""
+
+    model_size: tuple[int, int]
+    track_size: tuple[int, int]
+
+    def model_image(self, rgb):
+        return resize_rgb(rgb, self.model_size)
+
+    def track_gray(self, rgb):
+        return gray(resize_rgb(rgb, self.track_size))
+
+    @property
+    def scale(self) -> float:
+        return self.track_size[0] / self.model_size[0]
+
+    def to_model(self, xy):
+        return (np.asarray(xy) + 0.5) / self.scale - 0.5
+
+    def to_track(self, xy):
+        return (np.asarray(xy) + 0.5) * self.scale - 0.5
+
+
+@dataclass
+class Reference:
+    gray: np.ndarray               # (K, h, w) frames at the tracking resolution
+    images: np.ndarray             # (K, H, W, 3) frames at the run's resolution
+    tracks: np.ndarray             # (N, K, 2) model-resolution pixels
+    markers: np.ndarray            # (K, M, 3) world metres (evaluation only)
+    joints: np.ndarray             # (K, n) raw (evaluation only)
+    commands: np.ndarray           # (K, n) normalised
+    world_points: np.ndarray | None = None  # (N, K, 3) for 3D targets
+
+
+def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int = 3,
+                   min_motion_px: float = 1.0, seed: int = 0) -> Reference:
+    """Execute the task's commands in the sim, film them, and track points through the video."""
+    world.robot = SimRobot(world.scene, seed=seed + 1000)  # the "teleoperation" session
+    frames, images, markers, joints = [], [], [], []
+    for u in task.commands:
+        world.send(u)
+        world.robot.settle(max_time=3.0)
+        rgb = world.frame()
+        frames.append(views.track_gray(rgb))
+        images.append(views.model_image(rgb))
+        markers.append(world.markers.positions(world.robot))
+        joints.append(world.robot.joint_positions())
+    frames = np.stack(frames)
+    h, w = frames.shape[1:]
+    ys, xs = np.mgrid[spacing_px // 2:h:spacing_px, spacing_px // 2:w:spacing_px]
+    queries = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float32)
+    flow = dis_estimator()
+    flows = np.stack([flow(np.repeat(a[..., None], 3, -1), np.repeat(b[..., None], 3, -1))
+                      for a, b in zip(frames[:-1], frames[1:])]) if len(frames) > 1 else np.zeros((0, h, w, 2))
+    tracks = track_points(frames, flows, np.zeros(len(queries), np.int32), queries, TrackParams())
+    motion = np.linalg.norm(tracks.positions - tracks.positions[:, :1], axis=-1).max(axis=1)
+    keep = np.flatnonzero((motion > min_motion_px * views.scale) & tracks.visible.all(axis=1))
+    if keep.size == 0:
+        raise NjfError(f"task {task.name}: nothing moves in the reference video of camera {world.camera.id}")
+    keep = np.random.default_rng(seed).permutation(keep)[:task.points]
+    return Reference(frames, np.stack(images), views.to_model(tracks.positions[keep]), np.stack(markers),
+                     np.stack(joints),
+                     task.commands.copy())
+
+
+def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, flow, fb_px: float = 1.0):
+    """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
+    from reference frame k and checked by tracking back."""
+    ref = reference.gray[k]
+    as_rgb = lambda g: np.repeat(g[..., None], 3, -1)  # noqa: E731
+    queries = views.to_track(reference.tracks[:, k]).astype(np.float32)
+    zeros = np.zeros(len(queries), np.int32)
+    forward = track_points(np.stack([ref, live_gray]), flow(as_rgb(ref), as_rgb(live_gray))[None], zeros, queries)
+    live = forward.positions[:, 1]
+    back = track_points(np.stack([live_gray, ref]), flow(as_rgb(live_gray), as_rgb(ref))[None], zeros, live)
+    ok = forward.visible[:, 1] & (np.linalg.norm(back.positions[:, 1] - queries, axis=1) < fb_px * views.scale)
+    return views.to_model(live), ok
+
+
+# --- the loop --------------------------------------------------------------------------------
+
+@dataclass
+class LoopResult:
+    controller: str
+    steps: int = 0
+    reached: bool = False
+    stop_reason: str = "step_limit"
+    reference_steps_done: int = 0
+    trace: list = field(default_factory=list)      # per control step
+    per_step_marker_error_mm: list = field(default_factory=list)
+    timings_ms: dict = field(default_factory=dict)
+    final_markers: np.ndarray | None = None
+    final_joints: np.ndarray | None = None
+    snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
+
+
+def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, controller: str, *, model=None,
+             K=None, world_from_camera=None, params: ControlParams = ControlParams(),
+             broyden: BroydenParams = BroydenParams(), seed: int = 0, snapshots: int = 8) -> LoopResult:
+    """Run one controller ("njf" or "broyden") on the task; the robot starts at rest (u = 0)."""
+    world.robot = SimRobot(world.scene, seed=seed)
+    world.robot.settle(max_time=3.0)
+    u = np.zeros(len(world.low))
+    flow = dis_estimator()
+    K_ref = len(reference.commands)
+    njf = JacobianController(model, K, world_from_camera, params) if controller == "njf" else None
+    baseline = BroydenController(len(reference.tracks), len(u), broyden, params) if controller == "broyden" else None
+    result, k, times = LoopResult(controller), 0, {"track": [], "encode": [], "render": [], "solve": [], "total": []}
+    snap_at = set(np.linspace(0, task.max_steps, snapshots).astype(int).tolist())
+    while True:
+        step, rgb = result.steps, world.frame()
+        start = time.perf_counter()
+        live_gray = views.track_gray(rgb)
+        points, visible = locate(reference, k, live_gray, views, flow)
+        t_track = time.perf_counter() - start
+        targets = reference.tracks[:, k]
+        rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
+        markers = world.markers.positions(world.robot)
+        result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),
+                             "marker_error_mm": _marker_error_mm(markers, reference.markers[k]),
+                             "goal_error_mm": _marker_error_mm(markers, reference.markers[-1])})
+        if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
+            result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
+        done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.mean() >= MIN_VISIBLE
+        last = (done and k == K_ref - 1) or step == task.max_steps
+        if last and result.snapshots[-1][0] != step:
+            result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
+        if done:
+            result.per_step_marker_error_mm.append(_marker_error_mm(markers, reference.markers[k]))
+            if k == K_ref - 1:
+                result.reached, result.stop_reason = True, "reached"
+                break
+            k += 1
+            continue  # the next target from the same frame: no command was sent, no step spent
+        if step == task.max_steps:
+            break
+        if baseline is not None:
+            baseline.observe(points, visible)
+            start = time.perf_counter()
+            du = baseline.step(points, targets, visible, u)
+            times["solve"].append(time.perf_counter() - start)
+            times["total"].append(t_track + times["solve"][-1])
+        else:
+            image = views.model_image(rgb)
+            goal = targets if task.targets == "2d" else reference.world_points[:, k]
+            out = njf.step(image, points, goal, visible, u)
+            for name, seconds in out.timings_s.items():
+                times[name].append(seconds)
+            times["total"].append(t_track + sum(out.timings_s.values()))
+            du = out.du
+        times["track"].append(t_track)
+        u = np.clip(u + du, -1.0, 1.0)
+        world.send(u)
+        result.steps += 1
+    result.reference_steps_done = len(result.per_step_marker_error_mm)
+    result.final_markers = world.markers.positions(world.robot)
+    result.final_joints = world.robot.joint_positions()
+    result.timings_ms = {name: float(np.median(v) * 1e3) if v else None for name, v in times.items()}
+    return result
+
+
+def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:
+    return float(np.linalg.norm(markers - reference, axis=1).mean() * 1e3)
+
+
+def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
+    """3D targets: the reference points lifted to the world with the model's depth of each reference frame."""
+    points = np.zeros(reference.tracks.shape[:2] + (3,))
+    for k, image in enumerate(reference.images):
+        encoding = model.encode(image, K, world_from_camera)
+        surface, *_ = surface_jacobians(lambda x: model.field.query(encoding, x), K, world_from_camera,
+                                        reference.tracks[:, k], model.near, model.far,
+                                        coarse=model.coarse, fine=model.fine)
+        points[:, k] = surface.numpy()
+    reference.world_points = points
+
+
+def model_camera(world: SimWorld, model, dataset_root: Path | None):
+    """(K, world_from_camera) the controller uses: the dataset's calibration of the control camera if
+    it has one, else the rig's (the sim's truth), with K scaled to the run's resolution."""
+    K, pose = world.camera.K, world.camera.world_from_camera
+    calibration = Path(dataset_root) / "calibration" / "cameras.json" if dataset_root else None
+    if calibration is not None and calibration.is_file():
+        for camera in json.loads(calibration.read_text())["cameras"]:
+            if camera["id"] == world.camera.id:
+                K, pose = np.asarray(camera["K"]), np.asarray(camera["world_from_camera"])
+    return scale_intrinsics(K, model.resolution[0] / world.camera.width), np.asarray(pose, np.float64)

@@ -1,0 +1,233 @@
+"""The Neural Jacobian Field controller (the paper's "Closed-loop control"): from one camera frame
+and the desired motion of tracked robot points to a command change δu.
+
+Each step:
+
+1. encode the current frame once;
+2. render the surface point and its Jacobian (3 x n, world) along the ray of every tracked pixel;
+3. for 2D targets, map the Jacobians through the projection's derivative to 2 x n per point; for
+   3D targets (world points), use the 3D Jacobians directly;
+4. solve  min_δu  mean_i ||J_i δu - e_i||^2 + λ ||δu||^2  with e_i = target_i - current_i and the
+   bounds  -max_step <= δu <= max_step,  -1 <= u + δu <= 1  (normalised commands), by
+   damped least squares on the box (default, :func:`solve_dls`) or by the paper's gradient-based
+   optimiser (:func:`solve_gradient`).
+
+λ is ``damping`` times the mean diagonal of the normal matrix, so it has no units and means the
+same for pixels and metres. Rendering: the first step samples every ray coarse-to-fine over
+[near, far]; later steps sample only ``guided_samples`` depths within ``guide_width_m`` of the
+depth the same point had at the previous step (tracked points stay on the surface), which is
+what makes the loop fast. The renderer takes any ``query(points) -> FieldOutputs`` function, so a
+hand-built field can stand in for a trained one (tests).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from njf_model.cameras import pixel_rays, to_camera
+from njf_model.render import Query, render_coarse_to_fine, render_rays
+
+METHODS = ("dls", "gradient")
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    method: str = "dls"            # "dls" (damped least squares on the bounds) or "gradient"
+    damping: float = 0.02          # λ relative to the mean diagonal of JᵀJ
+    max_step: float = 0.08         # largest |δu| per channel per step, normalised units
+    gain: float = 1.0              # fraction of the desired motion asked for in one step
+    gradient_iterations: int = 150  # the gradient optimiser: Adam iterations
+    gradient_lr: float = 0.01
+    guided_samples: int = 8        # samples per ray around the previous depth (0: always coarse-to-fine)
+    guide_width_m: float = 0.03    # half-width of that depth window
+    min_opacity: float = 0.5       # a ray rendering less than this hits nothing: its point is ignored
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown control method {self.method!r}; choose one of {', '.join(METHODS)}")
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+# --- the solvers -------------------------------------------------------------------------------
+
+def command_bounds(u: np.ndarray, max_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of δu: the step limit and the safe range [-1, 1] of u + δu."""
+    u = np.asarray(u, dtype=np.float64)
+    return np.maximum(-max_step, -1.0 - u), np.minimum(max_step, 1.0 - u)
+
+
+def _normal_equations(J: np.ndarray, error: np.ndarray, weights: np.ndarray | None, damping: float):
+    """H = mean_i w_i J_iᵀJ_i + λ I and g = mean_i w_i J_iᵀ e_i for J (N, d, n), error (N, d)."""
+    N, d, n = J.shape
+    w = np.ones(N) if weights is None else np.asarray(weights, dtype=np.float64)
+    A = (J * np.sqrt(w)[:, None, None]).reshape(N * d, n)
+    b = (error * np.sqrt(w)[:, None]).reshape(N * d)
+    scale = max(float(w.sum()), 1e-12)
+    H, g = A.T @ A / scale, A.T @ b / scale
+    lam = damping * max(float(np.trace(H)) / n, 1e-12)
+    return H + lam * np.eye(n), g
+
+
+def box_qp(H: np.ndarray, g: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 50) -> np.ndarray:
+    """argmin ½ xᵀHx - gᵀx over low <= x <= high, H symmetric positive definite (n small).
+
+    Active set: solve on the free variables with the others at their bounds, clip; a step
+    is kept only if the objective falls, else a projected gradient step is taken instead, so
+    the objective never rises. Stops when the active set no longer changes x."""
+    objective = lambda x: 0.5 * x @ H @ x - g @ x  # noqa: E731
+    x = np.clip(np.linalg.solve(H, g), low, high)
+    lipschitz = float(np.linalg.eigvalsh(H).max())
+    for _ in range(iterations):
+        gradient = H @ x - g
+        at_bound = ((x <= low + 1e-12) & (gradient > 0)) | ((x >= high - 1e-12) & (gradient < 0))
+        free = ~at_bound
+        candidate = x.copy()
+        if free.any():
+            rhs = g[free] - H[np.ix_(free, ~free)] @ x[~free]
+            candidate[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+        candidate = np.clip(candidate, low, high)
+        if objective(candidate) > objective(x) - 1e-15:
+            candidate = np.clip(x - gradient / lipschitz, low, high)
+        if np.allclose(candidate, x, atol=1e-10, rtol=0):
+            return candidate
+        x = candidate
+    return x
+
+
+def solve_dls(J: np.ndarray, error: np.ndarray, u: np.ndarray, params: ControlParams = ControlParams(),
+              weights: np.ndarray | None = None) -> np.ndarray:
+    """δu (n,) by damped least squares within the command bounds; J (N, d, n), error (N, d)."""
+    H, g = _normal_equations(J, params.gain * np.asarray(error, np.float64), weights, params.damping)
+    return box_qp(H, g, *command_bounds(u, params.max_step))
+
+
+def solve_gradient(J: np.ndarray, error: np.ndarray, u: np.ndarray, params: ControlParams = ControlParams(),
+                   weights: np.ndarray | None = None) -> np.ndarray:
+    """δu (n,) by the paper's optimiser: Adam on the same objective from δu = 0, projected onto the
+    bounds after every step."""
+    H, g = (torch.as_tensor(a) for a in _normal_equations(J, params.gain * np.asarray(error, np.float64),
+                                                           weights, params.damping))
+    low, high = (torch.as_tensor(a) for a in command_bounds(u, params.max_step))
+    du = torch.zeros(len(g), dtype=torch.float64, requires_grad=True)
+    optimiser = torch.optim.Adam([du], lr=params.gradient_lr)
+    for _ in range(params.gradient_iterations):
+        optimiser.zero_grad()
+        loss = 0.5 * du @ H @ du - g @ du
+        loss.backward()
+        optimiser.step()
+        with torch.no_grad():
+            du.copy_(torch.maximum(torch.minimum(du, high), low))
+    return du.detach().numpy()
+
+
+def solve(J, error, u, params: ControlParams = ControlParams(), weights=None) -> np.ndarray:
+    return (solve_dls if params.method == "dls" else solve_gradient)(J, error, u, params, weights)
+
+
+# --- Jacobians of tracked pixels ----------------------------------------------------------------
+
+def projection_jacobians(points: torch.Tensor, jacobians: torch.Tensor, K: torch.Tensor,
+                         world_from_camera: torch.Tensor) -> torch.Tensor:
+    """(N, 2, n) d(pixel)/d(δu) of world points (N, 3) moving by jacobians (N, 3, n)."""
+    x, y, z = to_camera(points[None], world_from_camera[None])[0].unbind(-1)
+    z = z.clamp(min=1e-6)
+    zeros = torch.zeros_like(z)
+    d_pixel = torch.stack([torch.stack([K[0, 0] / z, zeros, -K[0, 0] * x / z ** 2], -1),
+                           torch.stack([zeros, K[1, 1] / z, -K[1, 1] * y / z ** 2], -1)], -2)
+    return d_pixel @ world_from_camera[:3, :3].T @ jacobians
+
+
+@torch.no_grad()
+def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, far: float, *,
+                      depth_guess: np.ndarray | None = None, coarse: int = 64, fine: int = 16,
+                      guided: int = 8, guide_width_m: float = 0.03):
+    """Render the rays through ``pixels`` (N, 2): (surface (N, 3), Jacobian (N, 3, n) world,
+    z-depth (N,), opacity (N,)) as torch tensors. With ``depth_guess`` (N,) (NaN where unknown),
+    guessed rays take ``guided`` evenly spaced depths within ``guide_width_m`` of the guess."""
+    K, pose = torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(world_from_camera, dtype=torch.float32)
+    pixels = torch.as_tensor(np.asarray(pixels), dtype=torch.float32)
+    origins, directions = pixel_rays(K[None], pose[None], pixels[None])
+    N = pixels.shape[0]
+    surface, jacobian = torch.zeros(N, 3), None
+    depth, opacity = torch.zeros(N), torch.zeros(N)
+    known = np.zeros(N, bool) if depth_guess is None or guided <= 0 else np.isfinite(depth_guess)
+    groups = [(np.flatnonzero(known), "guided"), (np.flatnonzero(~known), "full")]
+    for rows, kind in groups:
+        if rows.size == 0:
+            continue
+        o, d = origins[:, rows], directions[:, rows]
+        if kind == "guided":
+            centre = torch.as_tensor(depth_guess[rows], dtype=torch.float32)
+            offsets = torch.linspace(-guide_width_m, guide_width_m, guided)
+            depths = (centre[:, None] + offsets).clamp(near, far)[None]
+            out = render_rays(query, o, d, depths)
+        else:
+            out = render_coarse_to_fine(query, o, d, near, far, coarse=coarse, fine=fine)
+        if jacobian is None:
+            jacobian = torch.zeros(N, 3, out.jacobian.shape[-1])
+        index = torch.as_tensor(rows)
+        surface[index], jacobian[index] = out.surface[0], out.jacobian[0]
+        depth[index], opacity[index] = out.depth[0] / out.opacity[0].clamp(min=1e-6), out.opacity[0]
+    return surface, jacobian, depth, opacity
+
+
+# --- the controller over a trained model ---------------------------------------------------------
+
+@dataclass
+class StepResult:
+    du: np.ndarray                 # (n,) normalised command change
+    used: np.ndarray               # (N,) bool: points that took part in the solve
+    error: np.ndarray              # (N, d) desired motion (px or m)
+    surface: np.ndarray            # (N, 3) rendered surface points, world
+    timings_s: dict = field(default_factory=dict)  # encode, render, solve
+
+
+class JacobianController:
+    """One camera's controller over a :class:`~njf_model.inference.TrainedModel`.
+
+    ``step`` takes the frame at the model's resolution with the camera (K scaled to it), the
+    tracked points (N, 2) in its pixels, their targets ((N, 2) pixels or (N, 3) world metres), a
+    visibility mask and the current normalised command u (n,); it returns the δu to send."""
+
+    def __init__(self, model, K, world_from_camera, params: ControlParams = ControlParams()):
+        self.model, self.params = model, params
+        self.K, self.pose = np.asarray(K, np.float64), np.asarray(world_from_camera, np.float64)
+        self._K_t = torch.as_tensor(self.K, dtype=torch.float32)
+        self._pose_t = torch.as_tensor(self.pose, dtype=torch.float32)
+        self.depth_guess: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.depth_guess = None
+
+    def step(self, image: np.ndarray, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
+             u: np.ndarray) -> StepResult:
+        p, timings = self.params, {}
+        start = time.perf_counter()
+        encoding = self.model.encode(image, self.K, self.pose)
+        timings["encode"] = time.perf_counter() - start
+        start = time.perf_counter()
+        guess = self.depth_guess if self.depth_guess is not None and len(self.depth_guess) == len(points) else None
+        surface, J3, depth, opacity = surface_jacobians(
+            lambda x: self.model.field.query(encoding, x), self._K_t, self._pose_t, points, self.model.near,
+            self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
+            guided=p.guided_samples, guide_width_m=p.guide_width_m)
+        hit = opacity.numpy() >= p.min_opacity
+        previous = guess if guess is not None else np.full(len(points), np.nan)
+        self.depth_guess = np.where(hit, depth.numpy(), previous)  # a miss keeps its last guess
+        if targets.shape[-1] == 2:
+            J = projection_jacobians(surface, J3, self._K_t, self._pose_t).numpy().astype(np.float64)
+            error = np.asarray(targets, np.float64) - points
+        else:
+            J, error = J3.numpy().astype(np.float64), np.asarray(targets, np.float64) - surface.numpy()
+        timings["render"] = time.perf_counter() - start
+        start = time.perf_counter()
+        used = np.asarray(visible, bool) & hit & np.isfinite(error).all(-1)
+        du = solve(J[used], error[used], u, p) if used.any() else np.zeros(len(u))
+        timings["solve"] = time.perf_counter() - start
+        return StepResult(du, used, error, surface.numpy(), timings)

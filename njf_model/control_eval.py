@@ -1,0 +1,156 @@
+"""`njf control` and `njf eval-control`: run the closed loop in the sim and measure it like the paper's
+Extended Data Table 1, beside the Broyden baseline (docs/control.md).
+
+Per controller and scenario: final marker error (mean over the sim's markers, mm, against the
+reference's last frame), the tip's, joint error (degrees, hinge channels), the marker error at
+every reference step when the loop advanced past it, steps taken and why it stopped, and the loop
+rate (median latency of tracking, encoding, rendering and solving; Hz of their sum). Also a plot
+of the marker error over the steps (as Fig. 4e) and a contact sheet of the NJF run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from njf_data.dataset import Dataset
+from njf_data.jsonio import validate
+from njf_model.closed_loop import SimWorld, Views, lift_reference, load_task, make_reference, model_camera, run_loop
+from njf_model.control import ControlParams
+from njf_model.inference import TrainedModel
+
+SCHEMA = "control-metrics.schema.json"
+COLOURS = {"njf": (40, 110, 230), "broyden": (60, 160, 60)}  # BGR
+
+
+def _summary(result, reference, world) -> dict:
+    errors = np.linalg.norm(result.final_markers - reference.markers[-1], axis=1) * 1e3
+    tip = world.markers.names.index("tip") if "tip" in world.markers.names else -1
+    joint_error = np.abs(result.final_joints - reference.joints[-1])[world.hinge]
+    rate = result.timings_ms.get("total")
+    return {"final_marker_error_mm": float(errors.mean()), "final_tip_error_mm": float(errors[tip]),
+            "final_joint_error_deg": float(np.degrees(joint_error).mean()) if joint_error.size else None,
+            "per_step_marker_error_mm": result.per_step_marker_error_mm,
+            "mean_step_marker_error_mm": float(np.mean(result.per_step_marker_error_mm))
+            if result.per_step_marker_error_mm else None,
+            "steps": result.steps, "reached": result.reached, "stop_reason": result.stop_reason,
+            "reference_steps_done": result.reference_steps_done, "reference_steps": len(reference.commands),
+            "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
+            "distance_to_goal": [{k: t[k] for k in ("step", "reference_step", "rms_px", "marker_error_mm",
+                                                    "goal_error_mm")} for t in result.trace]}
+
+
+def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean",), controllers=("njf", "broyden"),
+            params: ControlParams = ControlParams(), max_steps: int | None = None, targets: str | None = None,
+            track_scale: float = 2.5, seed: int = 0, threads: int = 1, progress=None) -> tuple[dict, dict]:
+    """Run the task's closed loop per scenario and controller; (metrics document, pictures' data)."""
+    torch.set_num_threads(threads)  # one: on a busy 2-core machine two threads are 3-6x slower (docs/control.md)
+    model = TrainedModel.load(run)
+    dataset_root = Path(dataset or model.meta["dataset"])
+    manifest = Dataset.open(dataset_root).manifest
+    task = load_task(task_name, manifest.robot.name)
+    task = replace(task, **({"max_steps": max_steps} if max_steps else {}), **({"targets": targets} if targets else {}))
+    capture = manifest.cameras[0]
+    camera = camera or task.camera
+    size = tuple(model.resolution)
+    track_scale = task.track_scale or track_scale
+    views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))))
+    document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
+                "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
+                "track_resolution": list(views.track_size), "params": params.to_json(),
+                "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
+                "scenarios": {}}
+    pictures = {}
+    for scenario in scenarios:
+        world = SimWorld(manifest.robot.name, camera, len(manifest.cameras), capture.width, capture.height,
+                         scenario, seed)
+        try:
+            K, pose = model_camera(world, model, dataset_root)
+            reference = make_reference(world, task, views, seed=seed)
+            if task.targets == "3d":
+                lift_reference(reference, model, K, pose)
+            runs, results = {}, {}
+            for name in controllers:
+                started = time.perf_counter()
+                results[name] = run_loop(world, reference, task, views, name, model=model, K=K,
+                                         world_from_camera=pose, params=params, seed=seed)
+                runs[name] = _summary(results[name], reference, world) | {"points": len(reference.tracks),
+                                                                          "wall_s": time.perf_counter() - started}
+                if progress:
+                    progress(scenario, name, runs[name])
+        finally:
+            world.close()
+        entry = dict(runs.get("njf", {}))
+        if "broyden" in runs:
+            entry["baseline"] = runs["broyden"]
+        document["scenarios"][scenario] = entry
+        pictures[scenario] = results
+    clean = document["scenarios"].get("clean") or next(iter(document["scenarios"].values()))
+    for key in ("final_marker_error_mm", "loop_hz", "steps", "baseline"):
+        if key in clean:
+            document[key] = clean[key]
+    validate(document, SCHEMA, "the control metrics")
+    return document, pictures
+
+
+def plot_distance(results: dict, path: Path, title: str, width: int = 640, height: int = 360) -> None:
+    """Marker error (mm) to the current reference step over control steps, one line per controller."""
+    image = np.full((height, width, 3), 255, np.uint8)
+    left, right, top, bottom = 60, 20, 30, 40
+    series = {n: [(t["step"], t["marker_error_mm"]) for t in r.trace] for n, r in results.items()}
+    xs = max(max(s for s, _ in v) for v in series.values()) or 1
+    ys = max(max(e for _, e in v) for v in series.values()) or 1
+    to_px = lambda s, e: (int(left + s / xs * (width - left - right)),  # noqa: E731
+                          int(height - bottom - e / ys * (height - top - bottom)))
+    cv2.rectangle(image, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
+    for fraction in (0, 0.5, 1):
+        cv2.putText(image, f"{fraction * ys:.0f}", (5, to_px(0, fraction * ys)[1] + 4), 0, 0.4, (0, 0, 0))
+        cv2.putText(image, f"{fraction * xs:.0f}", (to_px(fraction * xs, 0)[0] - 8, height - bottom + 16), 0, 0.4,
+                    (0, 0, 0))
+    for index, (name, values) in enumerate(series.items()):
+        colour = COLOURS.get(name, (0, 0, 0))
+        cv2.polylines(image, [np.array([to_px(s, e) for s, e in values], np.int32)], False, colour, 2)
+        cv2.putText(image, name, (width - 120, top + 18 + 16 * index), 0, 0.5, colour, 2)
+    cv2.putText(image, title, (left, 20), 0, 0.5, (0, 0, 0), 1)
+    cv2.putText(image, "control step", (width // 2 - 40, height - 8), 0, 0.45, (0, 0, 0))
+    cv2.putText(image, "mm", (10, top - 8), 0, 0.45, (0, 0, 0))
+    cv2.imwrite(str(path), image)
+
+
+def contact_sheet(result, path: Path, columns: int = 4) -> None:
+    """The control camera at evenly spaced steps: live points (green) and their targets (red)."""
+    images = []
+    for step, gray, points, targets in result.snapshots:  # positions in the frame's pixels
+        tile = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+        for p, q in zip(points, targets):
+            cv2.circle(tile, tuple(int(round(v)) for v in q), 1, (0, 0, 255), -1)
+            cv2.circle(tile, tuple(int(round(v)) for v in p), 1, (0, 200, 0), -1)
+        cv2.putText(tile, f"step {step}", (3, 12), 0, 0.4, (255, 255, 255), 1)
+        images.append(tile)
+    if not images:
+        return
+    while len(images) % columns:
+        images.append(np.zeros_like(images[0]))
+    cv2.imwrite(str(path), np.vstack([np.hstack(images[i:i + columns]) for i in range(0, len(images), columns)]))
+
+
+def write_pictures(document: dict, pictures: dict, out: Path) -> dict:
+    """The metrics JSON, one distance-to-goal plot per scenario and the NJF clean run's contact sheet."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"metrics": out / f"control-{document['task']}.json"}
+    for scenario, results in pictures.items():
+        paths[f"plot_{scenario}"] = out / f"control-{document['task']}-{scenario}.png"
+        plot_distance(results, paths[f"plot_{scenario}"], f"{document['task']} ({scenario}): marker error to target")
+        if "njf" in results and results["njf"].snapshots:
+            paths[f"sheet_{scenario}"] = out / f"control-{document['task']}-{scenario}-sheet.png"
+            contact_sheet(results["njf"], paths[f"sheet_{scenario}"])
+    tmp = paths["metrics"].with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(document, indent=2))
+    tmp.replace(paths["metrics"])
+    return paths

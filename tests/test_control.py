@@ -1,0 +1,157 @@
+"""The controller: exact solves with a hand-built field, bounds, the closed loop on the finger."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from njf_cli.main import main
+from njf_model.broyden import BroydenController
+from njf_model.cameras import project
+from njf_model.control import ControlParams, box_qp, projection_jacobians, solve, surface_jacobians
+from njf_model.field import FieldOutputs
+
+TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_samples=10", "--set",
+        "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
+        "model.encoder_widths=[8,16,16]", "--set", "log_every=20", "--set", "checkpoint_every=20",
+        "--set", "inference_coarse_samples=16", "--set", "inference_fine_samples=8"]
+ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
+POSE = torch.eye(4)
+
+
+def njf(*args) -> int:
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    return exit_info.value.code
+
+
+def wall_query(points: torch.Tensor) -> FieldOutputs:
+    """An opaque wall at z = 1 m whose Jacobian (3 x 3) varies with x and y, so points differ."""
+    slab = ((points[..., 2] - 1.0).abs() < 0.02).float()
+    x, y = points[..., 0], points[..., 1]
+    base = torch.tensor([[0.02, -0.01, 0.0], [0.0, 0.03, 0.01], [0.05, 0.01, -0.02]])
+    J = base + torch.stack([torch.stack([y, x, 0 * x], -1), torch.stack([0 * x, y, x], -1),
+                            torch.stack([x * y, 0 * x, y], -1)], -2) * 0.1
+    return FieldOutputs(slab * 500.0, torch.full(points.shape[:-1] + (3,), 0.5), J)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    pixels = np.array([[x, y] for x in (3.0, 15.0, 28.0) for y in (4.0, 12.0, 20.0)])
+    surface, J3, depth, opacity = surface_jacobians(wall_query, K, POSE, pixels, 0.5, 1.5, coarse=200, fine=32)
+    assert torch.allclose(opacity, torch.ones(len(pixels)), atol=1e-3)
+    return pixels, surface, J3
+
+
+def test_solver_recovers_a_known_command_change_in_3d_and_2d(rendered) -> None:
+    pixels, surface, J3 = rendered
+    true_du = np.array([0.03, -0.05, 0.02])
+    exact = ControlParams(damping=0.0, max_step=0.5)
+    moved = surface + (J3 @ torch.as_tensor(true_du, dtype=torch.float32))
+    du_3d = solve(J3.numpy().astype(np.float64), (moved - surface).numpy(), np.zeros(3), exact)
+    np.testing.assert_allclose(du_3d, true_du, atol=1e-5)
+
+    J2 = projection_jacobians(surface, J3, K, POSE).numpy().astype(np.float64)
+    before, _ = project(surface[None], K[None], POSE[None])
+    after, _ = project(moved[None], K[None], POSE[None])
+    np.testing.assert_allclose(before[0].numpy(), pixels, atol=2e-3)  # surface points lie on their rays
+    du_2d = solve(J2, (after - before)[0].numpy(), np.zeros(3), exact)
+    np.testing.assert_allclose(du_2d, true_du, atol=2e-3)  # the projection is nearly linear at this size
+    gradient = ControlParams(method="gradient", damping=0.0, max_step=0.5, gradient_iterations=600, gradient_lr=0.005)
+    np.testing.assert_allclose(solve(J2, (after - before)[0].numpy(), np.zeros(3), gradient), true_du, atol=5e-3)
+
+
+def test_guided_rendering_matches_the_full_rendering(rendered) -> None:
+    pixels, surface, J3 = rendered
+    guided = surface_jacobians(wall_query, K, POSE, pixels, 0.5, 1.5, depth_guess=np.full(len(pixels), 0.99),
+                               guided=16, guide_width_m=0.03)
+    assert torch.allclose(guided[0], surface, atol=6e-3)  # within the guided samples spacing (4 mm)
+    assert torch.allclose(guided[1], J3, atol=2e-3)
+
+
+def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(10, 2, 4))
+    want = A @ np.array([0.5, -0.4, 0.02, 0.3])  # far beyond one step
+    u = np.array([0.0, -0.95, 0.0, 0.98])
+    du = solve(A, want, u, ControlParams(damping=0.0, max_step=0.1))
+    assert np.all(np.abs(du) <= 0.1 + 1e-12) and np.all(np.abs(u + du) <= 1 + 1e-12)
+    H, g = np.einsum("kdi,kdj->ij", A, A) / 10, np.einsum("kdi,kd->i", A, want) / 10
+    objective = lambda x: 0.5 * x @ H @ x - g @ x  # noqa: E731
+    low, high = np.maximum(-0.1, -1 - u), np.minimum(0.1, 1 - u)
+    for _ in range(300):  # no feasible point is better
+        other = rng.uniform(low, high)
+        assert objective(du) <= objective(other) + 1e-9
+    assert np.allclose(box_qp(np.eye(2), np.array([5.0, -0.2]), -np.ones(2), np.ones(2)), [1.0, -0.2])
+
+
+def test_broyden_learns_a_linear_plant() -> None:
+    rng = np.random.default_rng(1)
+    plant = rng.normal(size=(6, 2, 2)) * 20  # px per unit
+    start, goal_u = rng.normal(size=(6, 2)) * 5, np.array([0.3, -0.2])
+    targets, u = start + plant @ goal_u, np.zeros(2)
+    controller = BroydenController(6, 2, control=ControlParams(max_step=0.1))
+    for _ in range(30):
+        points = start + plant @ u
+        controller.observe(points, np.ones(6, bool))
+        u = u + controller.step(points, targets, np.ones(6, bool), u)
+    np.testing.assert_allclose(u, goal_u, atol=1e-3)
+
+
+# --- the closed loop with a tiny trained finger run ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def finger_run(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("control") / "finger"
+    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "3", "--width", "64", "--height", "48",
+               "--episodes", "3", "--steps", "6", "--calibration-views", "0", "--quiet") == 0
+    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
+    run = root.parent / "run"
+    assert njf("train", root, "--out", run, "--steps", "20", *TINY, "--quiet") == 0
+    return root, run
+
+
+def write_task(folder: Path, **changes) -> Path:
+    task = {"name": "reach", "robot": "finger", "camera": "cam02", "targets": "2d", "advance_px": 0.3,
+            "final_px": 0.15, "max_steps": 8, "points": 40, "interpolate": 2, "track_scale": 4,
+            "commands": [[0, 0], [0.6, 0.6]]} | changes
+    path = folder / f"{task['name']}.json"
+    path.write_text(json.dumps(task))
+    return path
+
+
+def test_closed_loop_on_the_finger_reduces_the_distance_to_goal(finger_run, tmp_path: Path) -> None:
+    from njf_model.control_eval import control, write_pictures
+
+    dataset, run = finger_run
+    document, pictures = control(run, str(write_task(tmp_path)), dataset=dataset)
+    njf_run = document["scenarios"]["clean"]
+    goal = [t["goal_error_mm"] for t in njf_run["distance_to_goal"]]
+    assert njf_run["steps"] >= 1 and njf_run["points"] > 0
+    assert goal[-1] < 0.7 * goal[0], f"distance to goal went from {goal[0]:.1f} to {goal[-1]:.1f} mm"
+    assert document["baseline"]["steps"] >= 1  # the Broyden baseline ran on the same task
+    paths = write_pictures(document, pictures, tmp_path / "out")
+    assert json.loads(paths["metrics"].read_text())["task"] == "reach"
+    assert paths["plot_clean"].stat().st_size > 0 and paths["sheet_clean"].stat().st_size > 0
+
+
+def test_an_unreachable_target_stops_at_the_step_limit_with_a_report(finger_run, tmp_path: Path, capsys) -> None:
+    dataset, run = finger_run
+    task = write_task(tmp_path, name="never", final_px=0.0, max_steps=3)  # no error is below 0 px
+    assert njf("control", run, "--task", task, "--dataset", dataset, "--out", tmp_path / "out", "--json") == 0
+    document = json.loads(capsys.readouterr().out)
+    assert document["steps"] == 3
+    clean = document["scenarios"]["clean"]
+    assert clean["stop_reason"] == "step_limit" and clean["reached"] is False
+    assert np.isfinite(clean["final_marker_error_mm"])
+
+
+def test_an_unknown_task_is_one_clear_error(finger_run, capsys) -> None:
+    dataset, run = finger_run
+    assert njf("control", run, "--task", "juggle", "--dataset", dataset) == 1
+    assert "no task 'juggle'" in capsys.readouterr().err
