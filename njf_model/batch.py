@@ -41,13 +41,20 @@ def collate(samples: list[dict]) -> dict:
     return out
 
 
-def _pick_views(cameras: int, batch: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(input, target) camera indices per sample, different from each other when there are two or more."""
+def _pick_views(cameras: int, batch: int, input_view_fraction: float, generator: torch.Generator
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(input, target) camera indices per sample.
+
+    The target is another camera, as in the paper, except for ``input_view_fraction`` of the
+    samples, which render the input view itself: control renders the rays of the camera it
+    sees through, so the field must be good there too.
+    """
     inputs = torch.randint(cameras, (batch,), generator=generator)
     if cameras == 1:
         return inputs, inputs
     shift = torch.randint(1, cameras, (batch,), generator=generator)
-    return inputs, (inputs + shift) % cameras
+    same = torch.rand(batch, generator=generator) < input_view_fraction
+    return inputs, torch.where(same, inputs, (inputs + shift) % cameras)
 
 
 def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator: torch.Generator) -> torch.Tensor:
@@ -63,10 +70,10 @@ def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator
 
 def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fine: int, near: float, far: float,
                depth_sigma: float, background_probability: float, patch_probability: float,
-               generator: torch.Generator) -> StepBatch:
+               generator: torch.Generator, input_view_fraction: float = 0.0) -> StepBatch:
     """One step's batch from collated loader tensors (B timesteps of C cameras)."""
     size, cameras = batch["rgb"].shape[0], batch["rgb"].shape[1]
-    inputs, targets = _pick_views(cameras, size, generator)
+    inputs, targets = _pick_views(cameras, size, input_view_fraction, generator)
     rows = torch.arange(size)
     input_images = randomise_input(batch["rgb"][rows, inputs], batch["mask"][rows, inputs], generator,
                                    background_probability=background_probability,

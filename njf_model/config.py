@@ -41,6 +41,7 @@ class TrainConfig:
     near_m: float | None = None  # None: from the shards' depth statistics
     far_m: float | None = None
     robot_ray_fraction: float = 0.5  # share of rays drawn from robot pixels of the target view
+    input_view_fraction: float = 0.25  # share of samples whose target view is the input view itself
     rgb_weight: float = 1.0
     depth_weight: float = 1.0
     flow_weight: float = 0.1
