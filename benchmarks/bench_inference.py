@@ -1,0 +1,91 @@
+"""Inference speed: milliseconds per encoded input image and per rendered image at 128x96.
+
+Times the inference API (njf_model.inference.TrainedModel) as evaluation and control use it:
+one encode per input image; a whole image's rays rendered in batches, with and without flow.
+With ``--run`` a trained run is timed; otherwise a field of the default configuration with
+untrained weights (same cost) and ``--commands`` channels.
+
+    PYTHONPATH=. python benchmarks/bench_inference.py [--run RUN] [--repeats 3] [--threads N]
+
+Prints one JSON object naming the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from machine import machine  # noqa: E402
+from njf_model.config import TrainConfig  # noqa: E402
+from njf_model.field import FieldConfig, NeuralJacobianField  # noqa: E402
+from njf_model.inference import TrainedModel, image_pixels  # noqa: E402
+
+
+def default_model(commands: int, width: int, height: int) -> TrainedModel:
+    config = TrainConfig()
+    torch.manual_seed(0)
+    field = NeuralJacobianField(FieldConfig(n_commands=commands, scene_depth_m=0.6, scene_scale_m=0.3,
+                                            **asdict(config.model)))
+    meta = {"near_m": 0.3, "far_m": 0.9, "inference_coarse_samples": config.inference_coarse_samples,
+            "inference_fine_samples": config.inference_fine_samples,
+            "command_names": [f"u{k}" for k in range(commands)], "resolution": [width, height]}
+    return TrainedModel(field, meta, 0)
+
+
+def timed(function, repeats: int) -> float:
+    """Median milliseconds of ``repeats`` calls after one warm-up call."""
+    function()
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(1000 * (time.perf_counter() - started))
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, help="A trained run folder (default: an untrained default field).")
+    parser.add_argument("--commands", type=int, default=6, help="Command channels of the default field.")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice).")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    width, height = 128, 96
+    model = TrainedModel.load(args.run) if args.run else default_model(args.commands, width, height)
+    width, height = model.resolution
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    f = 1.2 * width
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    pose = np.eye(4)
+    pixels = image_pixels(width, height)
+    delta = np.full(len(model.command_names), 0.1)
+    encoding = model.encode(image, K, pose)
+    result = {
+        "benchmark": "inference", "machine": machine(), "threads": torch.get_num_threads(),
+        "model": str(args.run) if args.run else "default config, untrained weights",
+        "resolution": [width, height], "rays_per_image": width * height,
+        "samples_per_ray": model.coarse + model.fine, "commands": len(model.command_names),
+        "encode_ms": timed(lambda: model.encode(image, K, pose), args.repeats),
+        "render_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels), args.repeats),
+        "render_with_flow_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels, delta=delta),
+                                               args.repeats),
+    }
+    result["rays_per_s"] = result["rays_per_image"] / (result["render_with_flow_ms_per_image"] / 1000)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

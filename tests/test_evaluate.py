@@ -1,0 +1,200 @@
+"""`njf eval-depth-flow` and `njf visualize` on a tiny trained run of the small sim robot."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from njf_cli.main import main
+from njf_data.jsonio import validate
+from njf_data.shards import ShardIndex
+from njf_data.shards import resample
+from njf_model.evaluate import EvalOptions, black_patches, evaluate
+from njf_model.evaluate_report import write_report
+from njf_model.inference import TrainedModel, image_pixels
+from njf_model.visualize import LEGEND_HEIGHT, panel_scale
+
+TINY = ["--set", "batch_size=2", "--set", "rays_per_image=64", "--set", "coarse_samples=8", "--set",
+        "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
+        "model.encoder_widths=[8,16,16]", "--set", "checkpoint_every=4", "--set", "log_every=2",
+        "--set", "inference_coarse_samples=12", "--set", "inference_fine_samples=4"]
+ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+SIZE = (32, 24)
+
+
+def njf(*args) -> int:
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    return exit_info.value.code
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("eval") / "finger"
+    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "64", "--height", "48",
+               "--episodes", "3", "--steps", "4", "--calibration-views", "0", "--quiet") == 0
+    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
+    out = root.parent / "run"
+    assert njf("train", root, "--out", out, "--steps", "4", *TINY, "--quiet") == 0
+    return out
+
+
+def _truth(root: Path, episode: str, step: int) -> dict:
+    """Ground truth of one observation brought to the training resolution, independently of njf_model."""
+    with np.load(root / f"groundtruth/{episode}/obs-{step:06d}.npz") as data:
+        obs = {k: data[k] for k in data.files}
+    flow = obs["flow"].astype(np.float32)
+    flow[obs["occluded"]] = np.nan
+    return {"depth": [resample.resize_depth(d, SIZE) for d in obs["depth"]],
+            "robot": [resample.resize_nearest(s >= 0, SIZE) for s in obs["segmentation"]],
+            "flow": [resample.resize_flow(f, SIZE) for f in flow], "capture_depth": obs["depth"]}
+
+
+def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys) -> None:
+    capsys.readouterr()
+    assert njf("eval-depth-flow", run, "--max-samples", "2", "--json", "--quiet") == 0
+    document = json.loads(capsys.readouterr().out)
+    validate(document, "metrics.schema.json", "stdout")
+    assert json.loads((run / "metrics.json").read_text()) == document
+    assert "| depth groundtruth robot (mm) |" in (run / "metrics.md").read_text()
+    assert document["samples"] == 2 and document["images"] == 2 * 2 * 2 and document["ground_truth"]
+    root = Path(document["dataset"])
+    model, index = TrainedModel.load(run), ShardIndex.open(root / "shards")
+    far = model.far
+    mine = {"depth_groundtruth_robot_mm": [], "depth_captured_all_mm": [], "flow_groundtruth_all_px": [],
+            "flow_shard_robot_px": []}
+    zero_motion_robot = []
+    samples = sorted({(r["episode"], r["step"]) for r in document["records"]})
+    assert len(samples) == 2
+    for episode, step in samples:
+        sample, truth = index.read(episode, step), _truth(root, episode, step)
+        for i in range(2):
+            encoding = model.encode(sample.rgb[i], sample.K[i], sample.world_from_camera[i])
+            for j in range(2):
+                out = model.render(encoding, sample.K[j], sample.world_from_camera[j], image_pixels(*SIZE),
+                                   delta=sample.delta)
+                depth, flow = out.depth.numpy().reshape(24, 32), out.flow.numpy().reshape(24, 32, 2)
+                robot, gt_depth, gt_flow = truth["robot"][j], truth["depth"][j], truth["flow"][j]
+                ok = robot & (gt_depth > 0) & (gt_depth <= far)
+                mine["depth_groundtruth_robot_mm"].append(1000 * np.mean(np.abs(depth - gt_depth)[ok]))
+                ok = (sample.depth[j] > 0) & (sample.depth[j] <= far)
+                mine["depth_captured_all_mm"].append(1000 * np.mean(np.abs(depth - sample.depth[j])[ok]))
+                known = ~np.isnan(gt_flow[..., 0])
+                mine["flow_groundtruth_all_px"].append(np.mean(np.sqrt(((flow - gt_flow) ** 2).sum(-1))[known]))
+                known_robot = ~np.isnan(sample.flow[j][..., 0]) & robot
+                mine["flow_shard_robot_px"].append(np.mean(np.sqrt(((flow - sample.flow[j]) ** 2).sum(-1))[known_robot]))
+                zero_motion_robot.append(np.mean(np.sqrt((sample.flow[j] ** 2).sum(-1))[known_robot]))
+    for name, values in mine.items():
+        overall = document["metrics"][name]["model"]["overall"]
+        assert overall["count"] == 8
+        assert overall["mean"] == pytest.approx(np.mean(values), rel=1e-4, abs=1e-6), name
+        assert overall["std"] == pytest.approx(np.std(values), rel=1e-3, abs=1e-6), name
+    assert document["depth_error_robot_mm"] == pytest.approx(np.mean(mine["depth_groundtruth_robot_mm"]), rel=1e-4)
+    assert document["flow_error_all_px"] == pytest.approx(np.mean(mine["flow_groundtruth_all_px"]), rel=1e-4)
+    zero = document["metrics"]["flow_shard_robot_px"]["zero_motion"]["overall"]["mean"]
+    assert zero == pytest.approx(np.mean(zero_motion_robot), rel=1e-4)
+    capture = document["metrics"]["flow_groundtruth_all_capture_px"]["model"]["overall"]["mean"]
+    assert capture == pytest.approx(2 * document["flow_error_all_px"], rel=1e-6)  # 64x48 captured, 32x24 trained
+
+    # the training split's mean flow, per camera and pixel
+    train = [s for s in index.index["samples"] if s["episode"] in index.index["split"]["train"]]
+    flows = np.stack([index.read(s["episode"], s["step"]).flow for s in train])
+    mean_flow = np.nan_to_num(np.nanmean(flows, axis=0))
+    episode, step = samples[0]
+    sample = index.read(episode, step)
+    record = next(r for r in document["records"] if (r["episode"], r["step"], r["input_camera"], r["target_camera"])
+                  == (episode, step, sample.camera_ids[0], sample.camera_ids[1]))
+    known = ~np.isnan(sample.flow[1][..., 0])
+    expected = np.mean(np.sqrt(((mean_flow[1] - sample.flow[1]) ** 2).sum(-1))[known])
+    assert record["values"]["train_mean"]["flow_shard_all_px"] == pytest.approx(expected, rel=1e-4)
+
+    # marker Jacobians: project, check visibility, render, compare, all by hand for one input view
+    jacobian = document["jacobian"]
+    assert jacobian is not None and jacobian["markers"] > 0
+    first = jacobian["records"][0]
+    sample = index.read(first["episode"], first["step"])
+    i = sample.camera_ids.index(first["input_camera"])
+    with np.load(root / f"groundtruth/{first['episode']}/state.npz") as state:
+        markers = state["markers"][first["step"]]
+        gt = state["marker_jacobians"][list(state["jacobian_steps"]).index(first["step"])]
+    cameras = {c["id"]: c for c in json.loads((root / f"groundtruth/{first['episode']}/cameras.json").read_text())["cameras"]}
+    pose = np.asarray(cameras[first["input_camera"]]["world_from_camera"])
+    rvec, _ = cv2.Rodrigues(pose[:3, :3].T)
+    tvec = -pose[:3, :3].T @ pose[:3, 3]
+    full, _ = cv2.projectPoints(markers, rvec, tvec, np.asarray(cameras[first["input_camera"]]["K"]), None)
+    small, _ = cv2.projectPoints(markers, rvec, tvec, sample.K[i], None)
+    z = (markers - pose[:3, 3]) @ pose[:3, :3][:, 2]
+    capture_depth = _truth(root, first["episode"], first["step"])["capture_depth"][i]
+    col, row = np.round(full[:, 0, 0]).astype(int), np.round(full[:, 0, 1]).astype(int)
+    inside = (col >= 0) & (col < 64) & (row >= 0) & (row < 48)
+    seen = np.where(inside, capture_depth[row.clip(0, 47), col.clip(0, 63)], -1)
+    visible = inside & (np.abs(seen - z) <= np.maximum(0.005, 0.02 * z))
+    assert visible.sum() == first["markers"]
+    encoding = model.encode(sample.rgb[i], sample.K[i], sample.world_from_camera[i])
+    predicted = model.render(encoding, sample.K[i], sample.world_from_camera[i],
+                             small[visible, 0].astype(np.float32)).jacobian.numpy()
+    relative = np.linalg.norm((predicted - gt[visible]).reshape(len(predicted), -1), axis=1) / \
+        np.linalg.norm(gt[visible].reshape(len(predicted), -1), axis=1)
+    assert first["relative_frobenius"] == pytest.approx(relative.tolist(), rel=1e-3)
+
+
+def test_occlusion_sweep_at_ratio_zero_equals_the_plain_evaluation(run: Path, tmp_path: Path) -> None:
+    options = EvalOptions(views="input", max_samples=1, occlusion_ratios=(0.0, 0.5))
+    document = evaluate(run, options=options)
+    zero, half = document["occlusion_sweep"]
+    plain = document["metrics"]
+    assert zero["achieved_ratio"] == 0.0 and half["achieved_ratio"] >= 0.5
+    assert zero["depth_all_mm"] == pytest.approx(plain["depth_groundtruth_all_mm"]["model"]["overall"], rel=1e-6)
+    assert zero["depth_robot_mm"] == pytest.approx(plain["depth_groundtruth_robot_mm"]["model"]["overall"], rel=1e-6)
+    assert half["depth_all_mm"]["mean"] != zero["depth_all_mm"]["mean"]  # the patches reach the encoder
+    paths = write_report(document, tmp_path)
+    plot = cv2.imread(str(paths["sweep"]))
+    assert plot.shape == (420, 640, 3) and (plot < 128).mean() > 0.005  # axes, labels and points drawn
+
+
+def test_black_patches_cover_at_least_the_ratio_and_are_black() -> None:
+    image = np.full((24, 32, 3), 200, np.uint8)
+    for ratio in (0.0, 0.2, 0.6):
+        patched, covered = black_patches(image, ratio, np.random.default_rng(0))
+        black = (patched == 0).all(-1)
+        assert covered >= ratio and black.mean() == pytest.approx(covered)
+        assert covered < ratio + 0.2 and ((patched == 200).all(-1) | black).all()
+
+
+def test_visualize_writes_pictures_of_the_expected_sizes_that_are_not_blank(run: Path, capsys) -> None:
+    import open3d as o3d
+
+    index = ShardIndex.open(Path(TrainedModel.load(run).meta["dataset"]) / "shards").index
+    sample = next(s for s in index["samples"] if s["episode"] in index["split"]["test"])
+    capsys.readouterr()
+    assert njf("visualize", run, "--sample", f"{sample['episode']}:{sample['step']}", "--camera", "cam01",
+               "--json") == 0
+    paths = json.loads(capsys.readouterr().out)
+    s = panel_scale(32)
+    width, height = 32 * s, 24 * s
+    expected = {"jacobian": (height + LEGEND_HEIGHT, 2 * width), "depth": (height, 3 * width),
+                "motion": (height, 3 * width)}  # the sample's δu and one panel per command channel (2)
+    for name, shape in expected.items():
+        picture = cv2.imread(paths[name])
+        assert picture.shape[:2] == shape, name
+        assert picture.std() > 10 and len(np.unique(picture.reshape(-1, 3), axis=0)) > 20, name
+    jacobian_panel = cv2.imread(paths["jacobian"])[:height, width:]
+    assert jacobian_panel.max() > 60  # the field is drawn, not only the dimmed image
+    cloud = o3d.io.read_point_cloud(paths["pointcloud"])
+    assert len(cloud.points) > 0 and cloud.has_colors()
+    assert np.isfinite(np.asarray(cloud.points)).all()
+
+
+def test_clear_errors(run: Path, tmp_path: Path, capsys) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert njf("eval-depth-flow", empty) == 1
+    assert "no trained model" in capsys.readouterr().err
+    assert njf("visualize", run, "--sample", "episode-0000") == 2
+    assert njf("visualize", run, "--sample", "episode-0000:0", "--camera", "nope") == 1
+    assert "choose one of cam00, cam01" in capsys.readouterr().err
+    assert njf("eval-depth-flow", run, "--ratios", "0,0.2") == 2
