@@ -207,7 +207,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
             "field": asdict(field_config), "command_names": index["command_names"],
             "command_normalisation": index["command_normalisation"], "resolution": index["resolution"],
             "near_m": near, "far_m": far, "inference_coarse_samples": config.inference_coarse_samples,
-            "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root),
+            "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root.resolve()),
             "shard_inputs": index["inputs"],
             "sources": index["sources"]})
     end = min(config.steps, until) if until is not None else config.steps
