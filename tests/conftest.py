@@ -62,6 +62,19 @@ def make_dataset(root: Path, episodes: int = 1, observations: int = 3, n_cameras
     return dataset
 
 
+# Shard sources that read the sim's truth: fast, for tests of the stages after them.
+ORACLE_SOURCES = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+
+
+def njf(*args) -> int:
+    """Run the CLI in this process; return its exit code."""
+    from njf_cli.main import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    return exit_info.value.code
+
+
 @pytest.fixture
 def dataset(tmp_path: Path) -> Dataset:
     return make_dataset(tmp_path / "ds")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from njf_cli.main import main
+from conftest import ORACLE_SOURCES, njf
 from njf_data.dataset import Dataset
 from njf_data.shards import ShardIndex
 from njf_model.cameras import pixel_rays, project
@@ -24,13 +24,7 @@ TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_
         "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
         "model.encoder_widths=[8,16,16]", "--set", "log_every=5", "--set", "checkpoint_every=20",
         "--set", "inference_coarse_samples=16", "--set", "inference_fine_samples=8"]
-ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
-
-
-def njf(*args) -> int:
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in args])
-    return exit_info.value.code
+ORACLE = ORACLE_SOURCES
 
 
 @pytest.fixture(scope="module")

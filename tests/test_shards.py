@@ -10,19 +10,13 @@ import numpy as np
 import pytest
 from torch.utils.data import DataLoader
 
-from njf_cli.main import main
+from conftest import ORACLE_SOURCES, njf
 from njf_data.dataset import Dataset
 from njf_data.shards import ShardDataset, ShardError, ShardIndex, TrainingTuple
 from njf_data.shards import resample
 from njf_data.shards.tar import read_shard, write_shard
 
-ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
-
-
-def njf(*args) -> int:
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in args])
-    return exit_info.value.code
+ORACLE = ORACLE_SOURCES
 
 
 @pytest.fixture(scope="module")
