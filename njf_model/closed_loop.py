@@ -111,10 +111,11 @@ def _occluded_scene(robot: str, camera_index: int, count: int, width: int, heigh
         spec.worldbody.add_geom(name=f"njf_occluder{len(spec.geoms)}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                                 fromto=[*to_mujoco(bottom), *to_mujoco(top)], size=[0.012 * size, 0, 0],
                                 material="njf_occluder", contype=0, conaffinity=0)
-    folder = Path(tempfile.mkdtemp(prefix="njf-occluded-"))
-    path = folder / Path(scene.path).name
-    path.write_text(spec.to_xml())
-    return load_scene(str(path))
+    # MuJoCo compiles from a file; the compiled scene needs nothing from it afterwards.
+    with tempfile.TemporaryDirectory(prefix="njf-occluded-") as folder:
+        path = Path(folder) / Path(scene.path).name
+        path.write_text(spec.to_xml())
+        return load_scene(str(path))
 
 
 class SimWorld:
