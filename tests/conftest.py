@@ -75,6 +75,18 @@ def njf(*args) -> int:
     return exit_info.value.code
 
 
+def njf_output(capsys, *args) -> tuple[int, str, str]:
+    """Run the CLI in this process; return (exit code, stdout, stderr) of this command alone."""
+    capsys.readouterr()  # drop what earlier commands printed
+    code = njf(*args)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# The finger at 128x96 with three cameras and no calibration session: the motion and mask tests' rig.
+FINGER_128 = ["--robot", "finger", "--cameras", "3", "--width", "128", "--height", "96", "--calibration-views", "0"]
+
+
 @pytest.fixture
 def dataset(tmp_path: Path) -> Dataset:
     return make_dataset(tmp_path / "ds")

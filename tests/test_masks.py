@@ -8,19 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import FINGER_128
+from conftest import njf_output as njf
 from njf_cli.main import main
 from njf_data.masks.segment import fill_holes, fit_support_plane, valid_median
 from njf_data.motion.storage import read_masks
 
-FINGER = ["--robot", "finger", "--cameras", "3", "--width", "128", "--height", "96", "--calibration-views", "0"]
-
-
-def njf(capsys, *args) -> tuple[int, str, str]:
-    capsys.readouterr()  # drop what earlier commands printed
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return exit_info.value.code, out, err
+FINGER = FINGER_128
 
 
 @pytest.fixture(scope="module")

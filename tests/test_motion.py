@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import FINGER_128
+from conftest import njf_output as njf
 from njf_cli.main import main
 from njf_data.dataset import Dataset
 from njf_data.motion.evaluate import tapvid_counts, tapvid_metrics
@@ -20,15 +22,7 @@ from njf_data.motion.storage import FLOW_PX_PER_UNIT, Tracks, read_flow, write_f
 from njf_data.stages import read_record
 from njf_data.validate import validate_dataset
 
-FINGER = ["--robot", "finger", "--cameras", "3", "--width", "128", "--height", "96", "--calibration-views", "0"]
-
-
-def njf(capsys, *args) -> tuple[int, str, str]:
-    capsys.readouterr()  # drop what earlier commands printed
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return exit_info.value.code, out, err
+FINGER = FINGER_128
 
 
 def _run(*args) -> None:
