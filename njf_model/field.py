@@ -24,19 +24,23 @@ import torch.nn.functional as F
 from torch import nn
 
 from njf_model.cameras import to_camera
+from njf_model.config import ModelConfig
 from njf_model.encoder import ImageEncoder
 from njf_model.shapes import Float, Tensor, UInt8, shaped
+
+
+_ARCHITECTURE = ModelConfig()  # the architecture's defaults live in one place: njf_model/config.py
 
 
 @dataclass
 class FieldConfig:
     n_commands: int
-    feature_dim: int = 64
-    encoder_widths: tuple[int, int, int] = (32, 64, 128)
-    width: int = 96
-    layers: int = 4
-    frequencies: int = 6
-    jacobian_hidden: int = 64
+    feature_dim: int = _ARCHITECTURE.feature_dim
+    encoder_widths: tuple[int, int, int] = _ARCHITECTURE.encoder_widths
+    width: int = _ARCHITECTURE.width
+    layers: int = _ARCHITECTURE.layers
+    frequencies: int = _ARCHITECTURE.frequencies
+    jacobian_hidden: int = _ARCHITECTURE.jacobian_hidden
     scene_depth_m: float = 1.0  # typical depth of the scene from a camera: points are centred there
     scene_scale_m: float = 0.5  # and divided by this, so encoded coordinates are about [-1, 1]
     jacobian_scale_m: float = 0.1  # typical |J| in metres per normalised command unit
