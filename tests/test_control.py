@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from njf_cli.main import main
+from conftest import ORACLE_SOURCES, njf
 from njf_model.broyden import BroydenController
 from njf_model.cameras import project
 from njf_model.control import ControlParams, box_qp, projection_jacobians, solve, surface_jacobians
@@ -19,15 +19,9 @@ TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_
         "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
         "model.encoder_widths=[8,16,16]", "--set", "log_every=20", "--set", "checkpoint_every=20",
         "--set", "inference_coarse_samples=16", "--set", "inference_fine_samples=8"]
-ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+ORACLE = ORACLE_SOURCES
 K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
 POSE = torch.eye(4)
-
-
-def njf(*args) -> int:
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in args])
-    return exit_info.value.code
 
 
 def wall_query(points: torch.Tensor) -> FieldOutputs:

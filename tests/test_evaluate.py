@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from njf_cli.main import main
+from conftest import ORACLE_SOURCES, njf
 from njf_data.jsonio import validate
 from njf_data.shards import ShardIndex
 from njf_data.shards import resample
@@ -22,14 +22,8 @@ TINY = ["--set", "batch_size=2", "--set", "rays_per_image=64", "--set", "coarse_
         "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
         "model.encoder_widths=[8,16,16]", "--set", "checkpoint_every=4", "--set", "log_every=2",
         "--set", "inference_coarse_samples=12", "--set", "inference_fine_samples=4"]
-ORACLE = ["--camera-source", "groundtruth", "--flow-source", "groundtruth", "--mask-source", "groundtruth"]
+ORACLE = ORACLE_SOURCES
 SIZE = (32, 24)
-
-
-def njf(*args) -> int:
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(a) for a in args])
-    return exit_info.value.code
 
 
 @pytest.fixture(scope="module")
