@@ -266,4 +266,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         checksums = [None] * world
         torch.distributed.all_gather_object(checksums, float(sum(p.double().sum() for p in field.parameters())))
         summary["ranks_in_sync"] = len(set(checksums)) == 1
+        # Leave together: a rank that exits while its peer still holds the connection can abort.
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
     return summary
