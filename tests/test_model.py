@@ -169,8 +169,8 @@ def _first_test_sample(shards: Path) -> tuple[str, int]:
 
 def test_two_process_ddp_run_keeps_ranks_equal(shards: Path, tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "OMP_NUM_THREADS": "1"}
-    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                             "--master_port", "29517", "-m", "njf_cli.main", "train", str(shards), "--out",
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--standalone",
+                             "-m", "njf_cli.main", "train", str(shards), "--out",
                              str(tmp_path / "ddp"), "--steps", "6", *TINY, "--set", "threads=1", "--quiet", "--json"],
                             capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
