@@ -1,7 +1,13 @@
-"""`njf capture sim` and `njf sim robots`: synthetic captures from the bundled MuJoCo sim."""
+"""`njf capture sim|record|import` and `njf sim robots`.
+
+`sim` and `record` run the same capture protocol (njf_data.capture.protocol) through the
+same stage; `sim` only fills in the bundled sim's driver. `import` turns a recording made
+by another tool into the same kind of capture.
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import click
@@ -9,6 +15,7 @@ from rich.table import Table
 
 from njf_cli.common import AppContext, dataset_argument, json_option, print_json, stage_options
 from njf_data.capture.stage import run_capture
+from njf_data.errors import NjfError
 from njf_data.progress import make_progress
 
 SIM_DRIVER = "njf_data.sim.driver:SimDriver"
@@ -61,6 +68,87 @@ def capture_sim(app: AppContext, dataset: Path, robot: str | None, mjcf: Path | 
     else:
         app.console.print(f"captured {result.computed} recordings ({result.skipped} already done) into "
                           f"{result_dataset.root} in {result.seconds:.1f}s")
+
+
+def _driver_options(text: str) -> dict:
+    """--driver-options: a JSON object, or the path of a JSON file holding one."""
+    source = "--driver-options"
+    if not text.lstrip().startswith(("{", "[")):
+        path = Path(text)
+        if not path.is_file():
+            raise NjfError(f"--driver-options {text!r} is neither a JSON object nor an existing JSON file")
+        text, source = path.read_text(), str(path)
+    try:
+        options = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise NjfError(f"{source} is not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+    if not isinstance(options, dict):
+        raise NjfError(f"{source} must be a JSON object of keyword arguments for the driver")
+    return options
+
+
+@capture.command("record")
+@dataset_argument
+@click.option("--driver", required=True, metavar="MODULE:CLASS",
+              help="The rig: a njf_data.capture.CaptureDriver subclass (docs/real-rigs.md).")
+@click.option("--driver-options", default="{}", metavar="JSON|FILE",
+              help="Keyword arguments for the driver: a JSON object or a JSON file.")
+@click.option("--episodes", type=click.IntRange(min=1), default=10, help="Robot episodes to record.")
+@click.option("--steps", type=click.IntRange(min=1), default=20, help="Random command changes per episode.")
+@click.option("--seed", type=int, default=0, help="Seed of the random commands.")
+@click.option("--calibration-views", type=click.IntRange(min=0), default=10,
+              help="Board poses in the calibration session (0: none; the driver must define a board).")
+@click.option("--delta-fraction", type=click.FloatRange(0, 1, min_open=True), default=0.1,
+              help="Bound of each random command change, as a fraction of the channel's safe range.")
+@stage_options
+@json_option
+@click.pass_obj
+def capture_record(app: AppContext, dataset: Path, driver: str, driver_options: str, episodes: int, steps: int,
+                   seed: int, calibration_views: int, delta_fraction: float, force: bool, workers: int, quiet: bool,
+                   as_json: bool) -> None:
+    """Capture DATASET from any rig: the protocol drives your CaptureDriver class."""
+    params = {"driver": driver, "driver_options": _driver_options(driver_options), "episodes": episodes,
+              "steps": steps, "seed": seed, "calibration_views": calibration_views, "delta_fraction": delta_fraction}
+    result_dataset, result = run_capture(dataset, params, command_line=app.command_line, force=force,
+                                         workers=workers, progress=make_progress(quiet or as_json))
+    if as_json:
+        print_json({"dataset": str(result_dataset.root), **result.to_json()})
+    else:
+        app.console.print(f"recorded {result.computed} recordings ({result.skipped} already done) with {driver} "
+                          f"into {result_dataset.root} in {result.seconds:.1f}s")
+
+
+@capture.command("import")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path, dir_okay=False))
+@dataset_argument
+@click.option("--mapping", "mapping_file", required=True, type=click.Path(path_type=Path, dir_okay=False),
+              help="Topic mapping (JSON, or TOML for a .toml file; schemas/import-mapping.schema.json).")
+@stage_options
+@json_option
+@click.pass_obj
+def capture_import(app: AppContext, recordings: tuple[Path, ...], dataset: Path, mapping_file: Path, force: bool,
+                   workers: int, quiet: bool, as_json: bool) -> None:
+    """Import RECORDINGS (ROS 2 bags in MCAP or Foxglove MCAP), one robot episode each, into DATASET."""
+    from njf_data.capture.importer import run_import
+    from njf_data.capture.mapping import read_mapping_document
+
+    result_dataset, result, reports = run_import(
+        dataset, recordings, read_mapping_document(mapping_file), mapping_source=str(mapping_file),
+        command_line=app.command_line, force=force, workers=workers, progress=make_progress(quiet or as_json))
+    if as_json:
+        print_json({"dataset": str(result_dataset.root), **result.to_json(), "recordings": reports})
+        return
+    for report in reports:
+        app.console.print(f"{report['recording']}: {report['observations']} observations of "
+                          f"{report['settled_states']} settled states ({report['dropped_states']} dropped)")
+        for reason in report["dropped_reasons"]:
+            app.console.print(f"  dropped: {reason}")
+        for camera_id, streams in report["frames"].items():
+            counts = ", ".join(f"{name} {c['matched']}/{c['total']} matched, {c['unmatched']} unmatched"
+                               for name, c in streams.items())
+            app.console.print(f"  {camera_id}: {counts}")
+    app.console.print(f"imported {result.computed} recordings ({result.skipped} already done) into "
+                      f"{result_dataset.root} in {result.seconds:.1f}s")
 
 
 @click.group()
