@@ -44,20 +44,23 @@ def capture() -> None:
 @click.option("--depth-noise/--no-depth-noise", default=True, help="RealSense D415-like noise on captured depth.")
 @click.option("--jacobian-every", type=click.IntRange(min=0), default=1,
               help="Record ground-truth marker Jacobians every N steps (0: never).")
+@click.option("--robot-option", "robot_options", multiple=True, metavar="NAME",
+              help="Attach an option the robot's MJCF declares (e.g. payload on hsa-platform); repeatable.")
 @stage_options
 @json_option
 @click.pass_obj
 def capture_sim(app: AppContext, dataset: Path, robot: str | None, mjcf: Path | None, cameras: int, episodes: int,
                 steps: int, width: int, height: int, seed: int, calibration_views: int, delta_fraction: float,
-                depth_noise: bool, jacobian_every: int, force: bool, workers: int, quiet: bool,
-                as_json: bool) -> None:
+                depth_noise: bool, jacobian_every: int, robot_options: tuple[str, ...], force: bool, workers: int,
+                quiet: bool, as_json: bool) -> None:
     """Capture DATASET from the bundled sim, with ground truth for evaluating every later stage."""
     if (robot is None) == (mjcf is None):
         raise click.UsageError("give exactly one of --robot NAME and --mjcf PATH")
     from njf_data.sim.driver import sim_driver_options  # imports MuJoCo; only this command needs it
 
     options = sim_driver_options(robot, str(mjcf) if mjcf else None, cameras=cameras, width=width, height=height,
-                                 depth_noise=depth_noise, jacobian_every=jacobian_every)
+                                 depth_noise=depth_noise, jacobian_every=jacobian_every,
+                                 robot_options=list(robot_options))
     params = {"driver": SIM_DRIVER, "driver_options": options, "episodes": episodes, "steps": steps, "seed": seed,
               "calibration_views": calibration_views, "delta_fraction": delta_fraction}
     result_dataset, result = run_capture(dataset, params, command_line=app.command_line, force=force,

@@ -16,7 +16,7 @@ def control_options(func):
     """Options both commands share."""
     options = [
         click.option("--task", "task", required=True,
-                     help="A bundled task (square, mit, poses, or a file stem like poppy-square) or a task JSON."),
+                     help="A bundled task (square, fist, roll-payload, grasp, ... or a file stem like poppy-square) or a task JSON."),
         click.option("--camera", help="The control camera's id in the dataset's rig [default: the task's]."),
         click.option("--dataset", type=click.Path(path_type=Path, file_okay=False),
                      help="The dataset the run was trained on (default: the one model.json names)."),
@@ -58,16 +58,17 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, max_st
 def _table(document: dict) -> Table:
     table = Table(title=f"{document['task']} on {document['robot']} from {document['camera']} "
                         f"(checkpoint {document['checkpoint_step']})")
-    for column in ("scenario", "controller", "final marker mm", "tip mm", "joints deg", "steps", "stop",
-                   "ref steps", "Hz"):
+    for column in ("scenario", "controller", "final marker mm", "tip mm", "fingertips mm", "joints deg",
+                   "command err", "steps", "stop", "ref steps", "Hz"):
         table.add_column(column)
     for scenario, entry in document["scenarios"].items():
         for name, r in (("njf", entry), ("broyden", entry.get("baseline"))):
             if not r or "steps" not in r:
                 continue
-            joints = r["final_joint_error_deg"]
+            joints, tips = r["final_joint_error_deg"], r.get("final_fingertip_error_mm")
             table.add_row(scenario, name, f"{r['final_marker_error_mm']:.2f}", f"{r['final_tip_error_mm']:.2f}",
-                          "-" if joints is None else f"{joints:.2f}", str(r["steps"]), r["stop_reason"],
+                          "-" if tips is None else f"{tips:.2f}", "-" if joints is None else f"{joints:.2f}",
+                          f"{r.get('final_command_error', float('nan')):.3f}", str(r["steps"]), r["stop_reason"],
                           f"{r['reference_steps_done']}/{r['reference_steps']}",
                           "-" if r["loop_hz"] is None else f"{r['loop_hz']:.1f}")
     return table

@@ -1,8 +1,9 @@
 """The closed loop in the sim: the one place that joins the controller with the simulator.
 
-    world = SimWorld.for_run(model, dataset, camera, scenario)     # the robot and one camera
-    reference = make_reference(world, task, model)                # the "teleoperated" video, tracked
-    result = run_loop(world, reference, model, task, "njf")        # or "broyden"
+    filmed = SimWorld.for_task(task, robot, camera, count, w, h, reference=True)  # nominal robot, clean
+    reference = make_reference(filmed, task, views)               # the "teleoperated" video, tracked
+    world = SimWorld.for_task(task, robot, camera, count, w, h, scenario)  # task's options, scenario
+    result = run_loop(world, reference, task, views, "njf", ...)  # or "broyden"
 
 The reference: the task's scripted command sequence (standing in for teleoperation) executed in
 the sim and seen by the control camera. Its points are the tracker's: a grid of queries on its
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +46,7 @@ from njf_model.control import ControlParams, JacobianController, surface_jacobia
 TASKS_DIR = Path(__file__).parent / "tasks"
 SCENARIOS = ("clean", "occluded", "background")
 SETTLE_S = 0.6  # sim seconds the robot gets to move after each command
+FINGERTIP_PREFIX = "fingertip"  # markers (sites njf_marker_fingertip_*) that the fingertip error uses
 MIN_VISIBLE = 0.5  # a reference step counts as reached only while this fraction of its points is tracked
 
 
@@ -64,6 +65,9 @@ class Task:
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
+    robot_options: tuple = ()      # robot options during the loop (a payload), see njf_data/sim/options.py
+    reference_robot_options: tuple = ()  # ... while the reference is filmed (the nominal robot by default)
+    objects: tuple = ()            # static scene objects (dicts), in the reference and the loop
 
     @classmethod
     def from_json(cls, data: dict) -> Task:
@@ -73,7 +77,8 @@ class Task:
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "points", "track_scale",
                 "description"}
-        return cls(commands=commands, **{k: v for k, v in data.items() if k in keys})
+        as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
+        return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
 
 def list_tasks() -> list[dict]:
@@ -94,43 +99,37 @@ def load_task(name: str, robot: str | None = None) -> Task:
 
 # --- the sim side ----------------------------------------------------------------------------
 
-def _occluded_scene(robot: str, camera_index: int, count: int, width: int, height: int):
-    """The scene with two thin posts between the control camera and the robot (no collisions)."""
-    scene = load_scene(robot)
-    camera = make_rig(scene, count, width, height)[camera_index]
+def _occluders(scene, camera) -> list[dict]:
+    """Two thin dark posts between the control camera and the robot (no collisions), as scene objects."""
     centre = (scene.bounds_min + scene.bounds_max) / 2
     eye = camera.world_from_camera[:3, 3]
     right = camera.world_from_camera[:3, 0]
     size = np.linalg.norm(scene.bounds_max - scene.bounds_min)
-    spec = mujoco.MjSpec.from_file(scene.path)
-    spec.add_material(name="njf_occluder", rgba=[0.2, 0.25, 0.3, 1])
-    for offset in (-0.06, 0.1):
+    posts = []
+    for index, offset in enumerate((-0.06, 0.1)):
         world = centre + 0.35 * (eye - centre) + offset * size * right
         bottom, top = world - [0, 0, 0.5 * size], world + [0, 0, 0.1 * size]
-        to_mujoco = lambda p: (scene.mujoco_from_world @ np.append(p, 1))[:3]  # noqa: E731
-        spec.worldbody.add_geom(name=f"njf_occluder{len(spec.geoms)}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                                fromto=[*to_mujoco(bottom), *to_mujoco(top)], size=[0.012 * size, 0, 0],
-                                material="njf_occluder", contype=0, conaffinity=0)
-    # MuJoCo compiles from a file; the compiled scene needs nothing from it afterwards.
-    with tempfile.TemporaryDirectory(prefix="njf-occluded-") as folder:
-        path = Path(folder) / Path(scene.path).name
-        path.write_text(spec.to_xml())
-        return load_scene(str(path))
+        posts.append({"name": f"occluder{index}", "shape": "capsule", "fromto": [*bottom, *top],
+                      "size": [0.012 * size], "rgba": [0.2, 0.25, 0.3, 1], "textured": False})
+    return posts
 
 
 class SimWorld:
     """The sim robot and one rig camera, as the dataset's rig placed it."""
 
     def __init__(self, robot: str, camera: str, count: int, width: int, height: int,
-                 scenario: str = "clean", seed: int = 0):
+                 scenario: str = "clean", seed: int = 0, *, robot_options=(), objects=()):
+        """`robot_options` and `objects` (see njf_data/sim/options.py) change the robot and the scene
+        but not the rig: its cameras come from the bare robot, as in the capture."""
         if scenario not in SCENARIOS:
             raise NjfError(f"unknown scenario {scenario!r}; choose from {', '.join(SCENARIOS)}")
-        scene = load_scene(robot)
+        scene = load_scene(robot, options=robot_options, objects=objects)
         ids = [c.id for c in make_rig(scene, count, width, height)]
         if camera not in ids:
             raise NjfError(f"camera {camera!r} is not in the rig ({', '.join(ids)})")
         if scenario == "occluded":
-            scene = _occluded_scene(robot, ids.index(camera), count, width, height)
+            posts = _occluders(scene, make_rig(scene, count, width, height)[ids.index(camera)])
+            scene = load_scene(robot, options=robot_options, objects=(*objects, *posts))
         if scenario == "background":  # another table colour under the same texture
             table = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_MATERIAL, "njf_table")
             if table >= 0:
@@ -142,6 +141,17 @@ class SimWorld:
         self.renderer = SimRenderer(scene)
         self.low, self.high = self.robot.command_low, self.robot.command_high
         self.hinge = np.array([c.joint_type == "hinge" for c in scene.channels])
+        fingertips = [i for i, name in enumerate(self.markers.names) if name.startswith(FINGERTIP_PREFIX)]
+        self.fingertips = np.array(fingertips, dtype=int)  # marker indices of the fingertips, maybe none
+
+    @classmethod
+    def for_task(cls, task: Task, robot: str, camera: str, count: int, width: int, height: int,
+                 scenario: str = "clean", seed: int = 0, *, reference: bool = False) -> SimWorld:
+        """The world of a task's loop, or (`reference=True`) of its reference video: the same
+        objects, the task's robot options for each (a payload only in the loop, by default)."""
+        options = task.reference_robot_options if reference else task.robot_options
+        return cls(robot, camera, count, width, height, scenario, seed, robot_options=options,
+                   objects=task.objects)
 
     def send(self, u: np.ndarray) -> None:
         """Command the normalised u (n,) and let the robot move for SETTLE_S (or until it settles)."""
@@ -251,6 +261,7 @@ class LoopResult:
     timings_ms: dict = field(default_factory=dict)
     final_markers: np.ndarray | None = None
     final_joints: np.ndarray | None = None
+    final_command: np.ndarray | None = None  # (n,) normalised
     snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
 
 
@@ -315,6 +326,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     result.reference_steps_done = len(result.per_step_marker_error_mm)
     result.final_markers = world.markers.positions(world.robot)
     result.final_joints = world.robot.joint_positions()
+    result.final_command = u.copy()
     result.timings_ms = {name: float(np.median(v) * 1e3) if v else None for name, v in times.items()}
     return result
 

@@ -2,7 +2,8 @@
 Extended Data Table 1, beside the Broyden baseline (docs/control.md).
 
 Per controller and scenario: final marker error (mean over the sim's markers, mm, against the
-reference's last frame), the tip's, joint error (degrees, hinge channels), the marker error at
+reference's last frame), the tip's, the fingertips' (markers named fingertip_*; none: null), joint
+error (degrees, hinge channels), command error (mean |u - u_ref|, normalised), the marker error at
 every reference step when the loop advanced past it, steps taken and why it stopped, and the loop
 rate (median latency of tracking, encoding, rendering and solving; Hz of their sum). Also a plot
 of the marker error over the steps (as Fig. 4e) and a contact sheet of the NJF run.
@@ -33,9 +34,12 @@ def _summary(result, reference, world) -> dict:
     errors = np.linalg.norm(result.final_markers - reference.markers[-1], axis=1) * 1e3
     tip = world.markers.names.index("tip") if "tip" in world.markers.names else -1
     joint_error = np.abs(result.final_joints - reference.joints[-1])[world.hinge]
+    command_error = np.abs(result.final_command - reference.commands[-1])  # normalised units (Table 1d)
     rate = result.timings_ms.get("total")
     return {"final_marker_error_mm": float(errors.mean()), "final_tip_error_mm": float(errors[tip]),
             "final_joint_error_deg": float(np.degrees(joint_error).mean()) if joint_error.size else None,
+            "final_fingertip_error_mm": float(errors[world.fingertips].mean()) if world.fingertips.size else None,
+            "final_command_error": float(command_error.mean()),
             "per_step_marker_error_mm": result.per_step_marker_error_mm,
             "mean_step_marker_error_mm": float(np.mean(result.per_step_marker_error_mm))
             if result.per_step_marker_error_mm else None,
@@ -65,16 +69,23 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
                 "track_resolution": list(views.track_size), "params": params.to_json(),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
+                "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
     pictures = {}
+    rig = (manifest.robot.name, camera, len(manifest.cameras), capture.width, capture.height)
+    # The reference is filmed once, in a clean scene with the nominal robot (the task's
+    # reference_robot_options); each loop runs with its scenario and the task's robot options.
+    filmed = SimWorld.for_task(task, *rig, "clean", seed, reference=True)
+    try:
+        reference = make_reference(filmed, task, views, seed=seed)
+        K, pose = model_camera(filmed, model, dataset_root)  # the rig does not depend on options or scenario
+        if task.targets == "3d":
+            lift_reference(reference, model, K, pose)
+    finally:
+        filmed.close()
     for scenario in scenarios:
-        world = SimWorld(manifest.robot.name, camera, len(manifest.cameras), capture.width, capture.height,
-                         scenario, seed)
+        world = SimWorld.for_task(task, *rig, scenario, seed)
         try:
-            K, pose = model_camera(world, model, dataset_root)
-            reference = make_reference(world, task, views, seed=seed)
-            if task.targets == "3d":
-                lift_reference(reference, model, K, pose)
             runs, results = {}, {}
             for name in controllers:
                 started = time.perf_counter()

@@ -23,6 +23,7 @@ from njf_data.sim.calibration import calibration_board_poses, set_board_pose  # 
 from njf_data.sim.depth_noise import add_depth_noise  # noqa: E402
 from njf_data.sim.groundtruth import Markers  # noqa: E402
 from njf_data.sim.model import list_bundled_robots, resolve_robot_path, robot_info  # noqa: E402
+from njf_data.sim.options import RobotOptionError  # noqa: E402
 from njf_data.sim.render import SimRenderer  # noqa: E402
 from njf_data.sim.rig import make_rig  # noqa: E402
 from njf_data.sim.robot import SimRobot  # noqa: E402
@@ -36,9 +37,18 @@ SETTLE_MAX_S = 3.0
 
 def sim_driver_options(robot: str | None, mjcf: str | None, **rest) -> dict:
     """Driver options for a bundled robot or a user MJCF; the file's hash goes in, so editing it
-    changes the capture's key."""
+    changes the capture's key. `robot_options` (names the model declares) only go in when given,
+    so captures without options keep their keys."""
     if (robot is None) == (mjcf is None):
         raise ValueError("give exactly one of robot and mjcf")
+    robot_options = list(rest.pop("robot_options", None) or ())
+    if robot_options:
+        known = robot_info(robot or mjcf)["options"]
+        unknown = [o for o in robot_options if o not in known]
+        if unknown:
+            raise RobotOptionError(f"{robot or Path(mjcf).stem} has no option {unknown[0]!r}; "
+                                   f"its options: {', '.join(known) or 'none'}")
+        rest["robot_options"] = robot_options
     if mjcf is not None:
         path = resolve_robot_path(mjcf).resolve()
         return {"robot": str(path), "mjcf_sha256": hashlib.sha256(path.read_bytes()).hexdigest(), **rest}
@@ -53,8 +63,9 @@ class SimDriver(CaptureDriver):
 
     def __init__(self, robot: str, cameras: int = 12, width: int = 640, height: int = 480,
                  depth_noise: bool = True, ground_truth: bool = True, jacobian_every: int = 1,
-                 mjcf_sha256: str | None = None):
-        self.scene = load_scene(robot)
+                 mjcf_sha256: str | None = None, robot_options: list[str] | None = None):
+        # Options (a payload) change the robot in front of the same rig; see njf_data/sim/options.py.
+        self.scene = load_scene(robot, options=tuple(robot_options or ()))
         self.robot_name = robot if robot in list_bundled_robots() else robot_info(robot)["name"] or Path(robot).stem
         self.board = self.scene.board_spec
         self.rig = make_rig(self.scene, count=cameras, width=width, height=height)

@@ -75,14 +75,18 @@ class SimOptions:
 
 
 def list_bundled_robots() -> list[str]:
-    """Names of the robots shipped in njf_data/sim/robots (file stem of each MJCF)."""
-    return sorted(p.stem for p in ROBOTS_DIR.glob("*.xml"))
+    """Names of the robots shipped in njf_data/sim/robots (file stem of each MJCF). Files with a
+    dot in the stem (`hsa-platform.payload.xml`) are option fragments or includes, not robots."""
+    return sorted(p.stem for p in ROBOTS_DIR.glob("*.xml") if "." not in p.stem)
 
 
 def robot_info(robot: str | os.PathLike) -> dict:
     """A robot's command channels without building a scene: {"name", "path",
     "command_names" (n,), "command_low"/"command_high" (n,) raw safe range, "joint_types" (n,)
-    ("hinge" = radians, "slide" = metres), "drives" (n,) ("position" | "motor")}."""
+    ("hinge" = radians, "slide" = metres), "drives" (n,) ("position" | "motor"), "options"
+    (the robot options it declares, see options.py)}."""
+    from .options import declared_options  # options.py needs nothing from here; keep it a leaf
+
     path = resolve_robot_path(robot)
     spec = load_robot_spec(path)
     channels = find_command_channels(spec.compile(), path)
@@ -94,6 +98,7 @@ def robot_info(robot: str | os.PathLike) -> dict:
         "command_high": [c.high for c in channels],
         "joint_types": [c.joint_type for c in channels],
         "drives": [c.drive for c in channels],
+        "options": sorted(declared_options(spec, path)),
     }
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from .options import apply_joint_couplings
 from .scene import SimScene
 
 JERK_DECAY_S = 0.06  # time constant of the overshoot's decay
@@ -81,6 +82,7 @@ class SimRobot:
 
         home = scene.home_command()
         self.data.qpos[self._qpos_addresses] = home
+        apply_joint_couplings(self.model, self.data.qpos)  # coupled joints start where they belong
         self._command = home.copy()
         self._target = home.copy()
         self._jerk_amplitude = np.zeros(len(channels))

@@ -32,6 +32,7 @@ from .model import (
     resolve_robot_path,
     robot_body_ids,
 )
+from .options import add_scene_objects, apply_joint_couplings, apply_robot_options
 
 OFFSCREEN_SAMPLES = 0  # no multisampling: 2-3x faster in software GL; edges alias a little
 MAX_RENDER_SIZE = (1920, 1440)  # offscreen framebuffer; the largest image the sim renders
@@ -60,6 +61,8 @@ class SimScene:
     world_from_mujoco: np.ndarray  # 4x4
     bounds_min: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world, metres
     bounds_max: np.ndarray = field(default_factory=lambda: np.zeros(3))  # over range of motion
+    robot_options: tuple = ()  # the robot options attached (see options.py)
+    objects: tuple = ()  # the scene objects added (dicts, world frame)
 
     @property
     def mujoco_from_world(self) -> np.ndarray:
@@ -77,17 +80,22 @@ class SimScene:
 
 
 def load_scene(robot: str | os.PathLike, *, board_spec: dict | None = None,
-               texture_seed: int = 0) -> SimScene:
+               texture_seed: int = 0, options=(), objects=()) -> SimScene:
     """Load a bundled robot (by name) or any MJCF file and dress it for capture.
 
     `board_spec=None` uses the default 5x7 board of 3 cm tags, scaled down for robots whose
-    range of motion is smaller than the board. Raises SimModelError for unusable models.
+    range of motion is smaller than the board. `options`: names of robot options the model
+    declares (a payload, see options.py); `objects`: static scene objects in the world frame.
+    Both are added after the rig's bounds, table and world frame are fixed from the bare
+    robot, so the cameras and the world frame are the same with and without them.
+    Raises SimModelError for unusable models, RobotOptionError for unknown options.
     """
     path = resolve_robot_path(robot)
     spec = load_robot_spec(path)
     bare_model = spec.compile()
     channels = find_command_channels(bare_model, path)  # fail early, before dressing it
     low, high, home_low, base_position = _range_of_motion_bounds(bare_model, channels)
+    apply_robot_options(spec, path, options)
     radius = float(np.linalg.norm(high - low)) / 2
     if board_spec is None:
         board_spec = board_mod.scaled_board_spec(min(1.0, radius / 0.3))
@@ -100,13 +108,6 @@ def load_scene(robot: str | os.PathLike, *, board_spec: dict | None = None,
     _add_background(spec)
     if bare_model.nlight == 0:
         _add_lights(spec, (low + high) / 2, radius)
-    _texture_robot_geoms(spec, rng)
-    board_mod.add_board_body(spec, board_spec)
-    spec.visual.quality.shadowsize = 0  # shadows are slow in software and not needed
-    spec.visual.quality.offsamples = OFFSCREEN_SAMPLES
-    spec.visual.global_.offwidth, spec.visual.global_.offheight = MAX_RENDER_SIZE
-    model = spec.compile()
-
     # The board's first pose: face-up on the table, centred under the robot's base
     # (board +x = MuJoCo +x, board +y = MuJoCo -y, see board.py).
     grid_w, grid_h = board_mod.board_grid_size_m(board_spec)
@@ -114,6 +115,13 @@ def load_scene(robot: str | os.PathLike, *, board_spec: dict | None = None,
                              table_z + BOARD_LIFT_M])
     world_from_mujoco = np.eye(4)
     world_from_mujoco[:3, 3] = -board_origin
+    add_scene_objects(spec, objects, np.linalg.inv(world_from_mujoco))
+    _texture_robot_geoms(spec, rng)
+    board_mod.add_board_body(spec, board_spec)
+    spec.visual.quality.shadowsize = 0  # shadows are slow in software and not needed
+    spec.visual.quality.offsamples = OFFSCREEN_SAMPLES
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = MAX_RENDER_SIZE
+    model = spec.compile()
 
     robot_bodies = robot_body_ids(model)
     board_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "njf_board")
@@ -131,6 +139,8 @@ def load_scene(robot: str | os.PathLike, *, board_spec: dict | None = None,
         world_from_mujoco=world_from_mujoco,
         bounds_min=low - board_origin,
         bounds_max=high - board_origin,
+        robot_options=tuple(options),
+        objects=tuple(objects),
     )
     return scene
 
@@ -154,6 +164,7 @@ def _range_of_motion_bounds(model: mujoco.MjModel, channels: list[ActuatorChanne
     for pose in poses:
         data.qpos[:] = model.qpos0
         data.qpos[addresses] = pose
+        apply_joint_couplings(model, data.qpos)
         mujoco.mj_kinematics(model, data)
         rotations = data.geom_xmat[robot_geoms].reshape(-1, 3, 3)
         centres = data.geom_xpos[robot_geoms] + np.einsum(
