@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from njf_model.augment import randomise_input
+from njf_model.bounds import ray_box_bounds
 from njf_model.cameras import pixel_rays
 from njf_model.losses import RayTargets
 from njf_model.render import depths_around, stratified_depths
@@ -23,9 +24,12 @@ class StepBatch:
     input_images: torch.Tensor  # (B, H, W, 3) uint8, randomised
     input_K: torch.Tensor  # (B, 3, 3)
     input_world_from_camera: torch.Tensor  # (B, 4, 4)
+    input_depth: torch.Tensor  # (B, H, W) measured depth of the input view (m, 0 = invalid)
+    input_mask: torch.Tensor  # (B, H, W) bool robot mask of the input view
     origins: torch.Tensor  # (B, R, 3)
     directions: torch.Tensor  # (B, R, 3)
     depths: torch.Tensor  # (B, R, S) sorted sample z-depths
+    backdrop: torch.Tensor  # (B, R) end of each ray's sampled stretch: where what it misses is rendered
     target_K: torch.Tensor
     target_world_from_camera: torch.Tensor
     delta: torch.Tensor  # (B, n)
@@ -70,8 +74,14 @@ def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator
 
 def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fine: int, near: float, far: float,
                depth_sigma: float, background_probability: float, patch_probability: float,
-               generator: torch.Generator, input_view_fraction: float = 0.0) -> StepBatch:
-    """One step's batch from collated loader tensors (B timesteps of C cameras)."""
+               generator: torch.Generator, input_view_fraction: float = 0.0,
+               box: tuple[torch.Tensor, torch.Tensor] | None = None) -> StepBatch:
+    """One step's batch from collated loader tensors (B timesteps of C cameras).
+
+    With ``box`` (low, high world corners, see :mod:`njf_model.bounds`) each ray is sampled
+    only inside it; a ray whose measured surface lies beyond its stretch is *empty*: it must
+    render nothing, which carves the robot's silhouette into the field.
+    """
     size, cameras = batch["rgb"].shape[0], batch["rgb"].shape[1]
     inputs, targets = _pick_views(cameras, size, input_view_fraction, generator)
     rows = torch.arange(size)
@@ -87,13 +97,21 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     def at_pixels(images: torch.Tensor) -> torch.Tensor:
         return images[rows, targets][rows[:, None], y, x]
 
+    if box is None:
+        entry, exit_ = torch.full((size, rays), near), torch.full((size, rays), far)
+    else:
+        entry, exit_, _ = ray_box_bounds(origins, directions, box[0], box[1], near, far)
     depth = at_pixels(batch["depth"])
     flow = at_pixels(batch["flow"])
+    inside = (depth >= entry - depth_sigma) & (depth <= exit_ + depth_sigma)
+    empty = (depth > exit_ + depth_sigma) & ~inside
     ray_targets = RayTargets(rgb=at_pixels(batch["rgb"]).float() / 255.0, depth=depth,
-                             depth_valid=(depth > 0) & (depth <= far),
-                             flow=flow, flow_valid=torch.isfinite(flow).all(-1))
-    sample_depths = torch.cat([stratified_depths(near, far, (size, rays), coarse, jitter=True, generator=generator),
-                               depths_around(depth, depth > 0, fine, depth_sigma, near, far, generator=generator)], -1)
-    return StepBatch(input_images, batch["K"][rows, inputs], batch["world_from_camera"][rows, inputs], origins,
-                     directions, torch.sort(sample_depths, -1).values, target_K, target_pose, batch["delta"],
+                             depth_valid=(depth > 0) & inside, flow=flow,
+                             flow_valid=torch.isfinite(flow).all(-1) & ~empty, empty=empty)
+    guided = depths_around(depth, (depth > 0) & inside, fine, depth_sigma, entry, exit_, generator=generator)
+    sample_depths = torch.cat([stratified_depths(entry, exit_, (size, rays), coarse, jitter=True, generator=generator),
+                               guided], -1)
+    return StepBatch(input_images, batch["K"][rows, inputs], batch["world_from_camera"][rows, inputs],
+                     batch["depth"][rows, inputs], batch["mask"][rows, inputs], origins,
+                     directions, torch.sort(sample_depths, -1).values, exit_, target_K, target_pose, batch["delta"],
                      ray_targets)

@@ -24,6 +24,8 @@ class ModelConfig:
     layers: int = 4
     frequencies: int = 6
     jacobian_hidden: int = 64
+    depth_prior: bool = True  # the encoder estimates per-pixel depth and the MLP sees offsets from it
+    coordinates: str = "world"  # points encoded in the robot box's world frame, or "camera" (the input camera's)
 
 
 @dataclass
@@ -31,7 +33,7 @@ class TrainConfig:
     steps: int = 3000
     batch_size: int = 4  # timesteps (input images) per step
     rays_per_image: int = 512  # target rays rendered per input image
-    learning_rate: float = 1e-3
+    learning_rate: float = 2e-3
     final_learning_rate_fraction: float = 0.05  # cosine decay to this fraction of the rate
     coarse_samples: int = 16  # stratified samples per training ray
     fine_samples: int = 8  # per training ray, around the measured depth
@@ -40,11 +42,15 @@ class TrainConfig:
     depth_sigma_m: float = 0.01
     near_m: float | None = None  # None: from the shards' depth statistics
     far_m: float | None = None
+    robot_box: bool = True  # sample rays only inside the box the training robot masks span (njf_model/bounds.py)
+    robot_box_margin_m: float = 0.03
     robot_ray_fraction: float = 0.5  # share of rays drawn from robot pixels of the target view
-    input_view_fraction: float = 0.25  # share of samples whose target view is the input view itself
+    input_view_fraction: float = 0.5  # share of samples whose target view is the input view itself
     rgb_weight: float = 1.0
     depth_weight: float = 1.0
     flow_weight: float = 0.1
+    empty_weight: float = 1.0  # opacity of rays whose measured surface lies beyond the robot box
+    input_depth_weight: float = 1.0  # the encoder's depth estimate against the input view's measured depth
     jacobian_phase_start: int | None = None  # from this step on, train only the Jacobian head on the flow loss
     background_probability: float = 0.5
     patch_probability: float = 0.3

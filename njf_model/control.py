@@ -45,6 +45,8 @@ class ControlParams:
     guided_samples: int = 8        # samples per ray around the previous depth (0: always coarse-to-fine)
     guide_width_m: float = 0.03    # half-width of that depth window
     min_opacity: float = 0.5       # a ray rendering less than this hits nothing: its point is ignored
+    # ... and in the depth window of a guided ray, which holds only part of a soft surface's opacity
+    min_guided_opacity: float = 0.2
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -146,13 +148,19 @@ def projection_jacobians(points: torch.Tensor, jacobians: torch.Tensor, K: torch
 @torch.no_grad()
 def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, far: float, *,
                       depth_guess: np.ndarray | None = None, coarse: int = 64, fine: int = 16,
-                      guided: int = 8, guide_width_m: float = 0.03):
+                      guided: int = 8, guide_width_m: float = 0.03, bounds=None):
     """Render the rays through ``pixels`` (N, 2): (surface (N, 3), Jacobian (N, 3, n) world,
     z-depth (N,), opacity (N,)) as torch tensors. With ``depth_guess`` (N,) (NaN where unknown),
-    guessed rays take ``guided`` evenly spaced depths within ``guide_width_m`` of the guess."""
+    guessed rays take ``guided`` evenly spaced depths within ``guide_width_m`` of the guess.
+    ``bounds(origins, directions) -> (entry, exit)`` narrows each ray's stretch (the run's robot
+    box, :meth:`TrainedModel.ray_bounds`); without it every ray spans [near, far]."""
     K, pose = torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(world_from_camera, dtype=torch.float32)
     pixels = torch.as_tensor(np.asarray(pixels), dtype=torch.float32)
     origins, directions = pixel_rays(K[None], pose[None], pixels[None])
+    if bounds is None:
+        entry, exit_ = torch.full(origins.shape[:2], float(near)), torch.full(origins.shape[:2], float(far))
+    else:
+        entry, exit_ = bounds(origins, directions)
     N = pixels.shape[0]
     surface, jacobian = torch.zeros(N, 3), None
     depth, opacity = torch.zeros(N), torch.zeros(N)
@@ -161,19 +169,22 @@ def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, f
     for rows, kind in groups:
         if rows.size == 0:
             continue
-        o, d = origins[:, rows], directions[:, rows]
+        o, d, low, high = origins[:, rows], directions[:, rows], entry[:, rows], exit_[:, rows]
         if kind == "guided":
             centre = torch.as_tensor(depth_guess[rows], dtype=torch.float32)
             offsets = torch.linspace(-guide_width_m, guide_width_m, guided)
-            depths = (centre[:, None] + offsets).clamp(near, far)[None]
-            out = render_rays(query, o, d, depths)
+            depths = torch.minimum(torch.maximum(centre[None, :, None] + offsets, low[..., None]), high[..., None])
+            out = render_rays(query, o, d, depths, backdrop=high)
         else:
-            out = render_coarse_to_fine(query, o, d, near, far, coarse=coarse, fine=fine)
+            out = render_coarse_to_fine(query, o, d, low, high, coarse=coarse, fine=fine)
         if jacobian is None:
             jacobian = torch.zeros(N, 3, out.jacobian.shape[-1])
         index = torch.as_tensor(rows)
         surface[index], jacobian[index] = out.surface[0], out.jacobian[0]
-        depth[index], opacity[index] = out.depth[0] / out.opacity[0].clamp(min=1e-6), out.opacity[0]
+        # The surface point's own depth along its ray, not the rendered depth (which puts what a
+        # ray misses at its far end).
+        along = ((out.surface[0] - o[0]) * d[0]).sum(-1) / (d[0] * d[0]).sum(-1)
+        depth[index], opacity[index] = along, out.opacity[0]
     return surface, jacobian, depth, opacity
 
 
@@ -216,8 +227,9 @@ class JacobianController:
         surface, J3, depth, opacity = surface_jacobians(
             lambda x: self.model.field.query(encoding, x), self._K_t, self._pose_t, points, self.model.near,
             self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
-            guided=p.guided_samples, guide_width_m=p.guide_width_m)
-        hit = opacity.numpy() >= p.min_opacity
+            guided=p.guided_samples, guide_width_m=p.guide_width_m, bounds=getattr(self.model, "ray_bounds", None))
+        hit = opacity.numpy() >= np.where(np.isfinite(guess) if guess is not None else False,
+                                          p.min_guided_opacity, p.min_opacity)
         previous = guess if guess is not None else np.full(len(points), np.nan)
         self.depth_guess = np.where(hit, depth.numpy(), previous)  # a miss keeps its last guess
         if targets.shape[-1] == 2:

@@ -45,6 +45,13 @@ class FieldConfig:
     scene_scale_m: float = 0.5  # and divided by this, so encoded coordinates are about [-1, 1]
     jacobian_scale_m: float = 0.1  # typical |J| in metres per normalised command unit
     density_scale: float = 10.0  # density per metre at raw output 1, for well-conditioned alphas
+    depth_prior: bool = _ARCHITECTURE.depth_prior
+    coordinates: str = _ARCHITECTURE.coordinates
+    world_centre_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # "world" coordinates: centred here
+    world_scale_m: float = 0.5  # and divided by this
+    near_m: float = 0.3  # range of the encoder's per-pixel depth estimate
+    far_m: float = 2.0
+    depth_offset_scale_m: float = 0.05  # unit of a point's offset from that estimate, before encoding
 
 
 @dataclass
@@ -53,6 +60,7 @@ class Encoding:
     layers, see :class:`NeuralJacobianField`) and its camera."""
 
     features: Float[Tensor, "B F h w"]
+    depth: Float[Tensor, "B 1 h w"] | None  # the encoder's per-pixel depth estimate (m), if the field has one
     K: Float[Tensor, "B 3 3"]
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
@@ -90,8 +98,20 @@ class NeuralJacobianField(nn.Module):
         self.trunk = nn.ModuleList([nn.Linear(config.width, config.width) for _ in range(config.layers - 1)])
         self.density_head = nn.Linear(config.width, 1)
         self.rgb_head = nn.Linear(config.width, 3)
+        # The depth prior: the encoder also estimates each pixel's depth, supervised directly by the
+        # input view's measured depth in training (every pixel of every encoded image, not only the
+        # rendered rays), and the MLP sees each point's offset from that estimate along the input
+        # ray. Geometry then starts from "the surface is where the estimate says" instead of being
+        # discovered through volume rendering alone, which learns far too slowly on a CPU budget.
+        if config.depth_prior:
+            self.depth_head = nn.Conv2d(config.feature_dim, 1, 1)
+            self.offset_input = nn.Linear(1 + 2 * config.frequencies, config.width)
         self.jacobian_head = nn.Sequential(nn.Linear(config.width, config.jacobian_hidden), nn.ReLU(inplace=True),
                                            nn.Linear(config.jacobian_hidden, 3 * config.n_commands))
+        # Start half-opaque across the scene (σ·scale ≈ 2.3, opacity ≈ 0.9 over one scene scale), so
+        # rays render the scene from the first step instead of first having to grow density.
+        start_density = 2.3 / config.scene_scale_m / config.density_scale
+        nn.init.constant_(self.density_head.bias, 1.0 + math.log(math.expm1(start_density)))
         nn.init.zeros_(self.jacobian_head[-1].weight)  # start from "nothing moves"
         nn.init.zeros_(self.jacobian_head[-1].bias)
 
@@ -100,7 +120,17 @@ class NeuralJacobianField(nn.Module):
                world_from_camera: Float[Tensor, "B 4 4"]) -> Encoding:
         features = self.encoder(images)
         volume = torch.cat([self.feature_input(features), self.feature_skip(features)], dim=1)
-        return Encoding(volume, K, world_from_camera, (images.shape[2], images.shape[1]))
+        depth = None
+        if self.config.depth_prior:
+            c = self.config
+            depth = c.near_m + (c.far_m - c.near_m) * torch.sigmoid(self.depth_head(features))
+        return Encoding(volume, depth, K, world_from_camera, (images.shape[2], images.shape[1]))
+
+    @shaped
+    def depth_estimate(self, encoding: Encoding) -> Float[Tensor, "B H W"]:
+        """The encoder's depth estimate at every pixel of the input image (m)."""
+        width, height = encoding.image_size
+        return F.interpolate(encoding.depth, size=(height, width), mode="bilinear", align_corners=False)[:, 0]
 
     def jacobian_parameters(self) -> list[nn.Parameter]:
         return list(self.jacobian_head.parameters())
@@ -109,9 +139,18 @@ class NeuralJacobianField(nn.Module):
         """σ, c and J at world points (B, N, 3)."""
         c = self.config
         camera_points = to_camera(points, encoding.world_from_camera)
-        from_features, skip = self._sample_features(encoding, camera_points).split(c.width, dim=-1)
-        centred = (camera_points - camera_points.new_tensor([0.0, 0.0, c.scene_depth_m])) / c.scene_scale_m
-        h = F.relu(self.point_input(positional_encoding(centred, c.frequencies)) + from_features)
+        volume = encoding.features if encoding.depth is None else torch.cat([encoding.features, encoding.depth], 1)
+        sampled = self._sample_features(volume, encoding, camera_points)
+        from_features, skip = sampled[..., :c.width], sampled[..., c.width:2 * c.width]
+        if c.coordinates == "world":
+            centred = (points - points.new_tensor(c.world_centre_m)) / c.world_scale_m
+        else:
+            centred = (camera_points - camera_points.new_tensor([0.0, 0.0, c.scene_depth_m])) / c.scene_scale_m
+        first = self.point_input(positional_encoding(centred, c.frequencies)) + from_features
+        if c.depth_prior:
+            offset = (camera_points[..., 2:3] - sampled[..., -1:]) / c.depth_offset_scale_m
+            first = first + self.offset_input(positional_encoding(offset.clamp(-8.0, 8.0) / 8.0, c.frequencies))
+        h = F.relu(first)
         skip_at = len(self.trunk) // 2
         for i, layer in enumerate(self.trunk):
             if i == skip_at:
@@ -123,8 +162,8 @@ class NeuralJacobianField(nn.Module):
         rotation = encoding.world_from_camera[:, None, :3, :3]
         return FieldOutputs(density, rgb, rotation @ jacobian_camera)
 
-    def _sample_features(self, encoding: Encoding, camera_points: Tensor) -> Tensor:
-        """The feature volume, bilinearly, at the points' projections into the input view (zeros outside it)."""
+    def _sample_features(self, volume: Tensor, encoding: Encoding, camera_points: Tensor) -> Tensor:
+        """``volume`` (B, F, h, w), bilinearly, at the points' projections into the input view (zeros outside it)."""
         K = encoding.K
         z = camera_points[..., 2].clamp(min=1e-4)
         x = camera_points[..., 0] / z * K[:, None, 0, 0] + K[:, None, 0, 2]
@@ -132,5 +171,5 @@ class NeuralJacobianField(nn.Module):
         width, height = encoding.image_size
         # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
         grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
-        sampled = F.grid_sample(encoding.features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return sampled[..., 0].transpose(1, 2)

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from njf_data.errors import NjfError
+from njf_model.bounds import ray_box_bounds
 from njf_model.cameras import pixel_rays, to_camera
 from njf_model.field import Encoding, FieldConfig, FieldOutputs, NeuralJacobianField
 from njf_model.render import render_coarse_to_fine
@@ -60,6 +61,17 @@ class TrainedModel:
         self.fine = meta.get("inference_fine_samples", 16)
         self.command_names = meta["command_names"]
         self.resolution = tuple(meta["resolution"])
+        box = meta.get("robot_box")
+        self.box = None if box is None else (torch.tensor(box["low"]), torch.tensor(box["high"]))
+
+    def ray_bounds(self, origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(entry, exit) of each ray (B, R) into the run's robot box and [near, far] (the whole range
+        for runs trained without a box)."""
+        if self.box is None:
+            shape = origins.shape[:-1]
+            return torch.full(shape, float(self.near)), torch.full(shape, float(self.far))
+        entry, exit_, _ = ray_box_bounds(origins, directions, *self.box, self.near, self.far)
+        return entry, exit_
 
     @classmethod
     def load(cls, run: Path | str, checkpoint: Path | str | None = None) -> TrainedModel:
@@ -91,19 +103,34 @@ class TrainedModel:
 
     @torch.no_grad()
     def render(self, encoding: Encoding, K, world_from_camera, pixels, *, delta=None, chunk: int = 4096) -> Rendered:
-        """Render the rays through ``pixels`` (N, 2) of a camera (K, world_from_camera)."""
+        """Render the rays through ``pixels`` (N, 2) of a camera (K, world_from_camera).
+
+        Rays that miss the robot box are not sampled at all: they render nothing (opacity 0,
+        depth at their far end, no motion).
+        """
         K, pose, pixels = _tensor(K)[None], _tensor(world_from_camera)[None], _tensor(pixels)
         delta = None if delta is None else _tensor(delta)[None]
-        parts = []
-        for start in range(0, pixels.shape[0], chunk):
-            origins, directions = pixel_rays(K, pose, pixels[None, start:start + chunk])
-            flow_kwargs = {} if delta is None else {"delta": delta, "target_K": K, "target_world_from_camera": pose}
-            parts.append(render_coarse_to_fine(lambda p: self.field.query(encoding, p), origins, directions,
-                                               self.near, self.far, coarse=self.coarse, fine=self.fine,
-                                               **flow_kwargs))
-        cat = lambda name: torch.cat([getattr(p, name)[0] for p in parts])  # noqa: E731
-        return Rendered(cat("depth"), cat("opacity"), cat("rgb"), cat("surface"), cat("jacobian"),
-                        cat("flow") if delta is not None else None)
+        origins, directions = pixel_rays(K, pose, pixels[None])
+        if self.box is None:
+            entry, exit_ = self.ray_bounds(origins, directions)
+            hit = torch.ones(pixels.shape[0], dtype=torch.bool)
+        else:
+            entry, exit_, hit = ray_box_bounds(origins, directions, *self.box, self.near, self.far)
+            hit = hit[0]
+        n, rows = pixels.shape[0], torch.nonzero(hit).flatten()
+        out = Rendered(depth=exit_[0].clone(), opacity=torch.zeros(n), rgb=torch.zeros(n, 3),
+                       surface=origins[0] + exit_[0, :, None] * directions[0],
+                       jacobian=torch.zeros(n, 3, len(self.command_names)),
+                       flow=None if delta is None else torch.zeros(n, 2))
+        flow_kwargs = {} if delta is None else {"delta": delta, "target_K": K, "target_world_from_camera": pose}
+        for start in range(0, rows.numel(), chunk):
+            part = rows[start:start + chunk]
+            rendered = render_coarse_to_fine(lambda p: self.field.query(encoding, p), origins[:, part],
+                                             directions[:, part], entry[:, part], exit_[:, part], coarse=self.coarse,
+                                             fine=self.fine, **flow_kwargs)
+            for name in ("depth", "opacity", "rgb", "surface", "jacobian") + (("flow",) if delta is not None else ()):
+                getattr(out, name)[part] = getattr(rendered, name)[0]
+        return out
 
     @torch.no_grad()
     def pixel_jacobians(self, encoding: Encoding, K, world_from_camera, pixels) -> tuple[torch.Tensor, Rendered]:

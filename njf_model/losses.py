@@ -21,6 +21,7 @@ class RayTargets:
     depth_valid: Bool[Tensor, "B R"]
     flow: Float[Tensor, "B R 2"]  # pixels of the target view
     flow_valid: Bool[Tensor, "B R"]
+    empty: Bool[Tensor, "B R"] | None = None  # the ray's measured surface lies beyond its sampled stretch
 
 
 @dataclass
@@ -28,6 +29,8 @@ class LossWeights:
     rgb: float = 1.0
     depth: float = 1.0  # per (10 cm)^2: depth errors are scaled by DEPTH_UNIT_M first
     flow: float = 0.1  # per pixel^2
+    input_depth: float = 1.0  # per 10 cm of absolute error
+    empty: float = 1.0  # per unit of opacity rendered by rays that should see nothing
 
 
 DEPTH_UNIT_M = 0.1
@@ -38,12 +41,34 @@ def _masked_mean(values: Tensor, valid: Tensor) -> Tensor:
 
 
 def rendering_losses(outputs: RenderOutputs, targets: RayTargets, weights: LossWeights) -> dict[str, Tensor]:
-    """{'rgb', 'depth', 'flow', 'total'}; the flow term is 0 when nothing was rendered for it."""
-    rgb = ((outputs.rgb - targets.rgb) ** 2).sum(-1).mean()
+    """{'rgb', 'depth', 'flow', 'empty', 'total'}; the flow term is 0 when nothing was rendered for it.
+
+    Colour is supervised only on rays that should hit something: what an empty ray sees lies
+    outside the sampled stretch, so the field is asked to render nothing there instead.
+    """
+    hits = torch.ones_like(targets.depth, dtype=torch.bool) if targets.empty is None else ~targets.empty
+    rgb = _masked_mean(((outputs.rgb - targets.rgb) ** 2).sum(-1), hits)
+    empty = torch.zeros(()) if targets.empty is None else _masked_mean(outputs.opacity, targets.empty)
     depth = _masked_mean(((outputs.depth - targets.depth) / DEPTH_UNIT_M) ** 2, targets.depth_valid)
     if outputs.flow is None:
         flow = torch.zeros(())
     else:
         flow = _masked_mean(((outputs.flow - torch.nan_to_num(targets.flow)) ** 2).sum(-1), targets.flow_valid)
-    total = weights.rgb * rgb + weights.depth * depth + weights.flow * flow
-    return {"rgb": rgb, "depth": depth, "flow": flow, "total": total}
+    total = weights.rgb * rgb + weights.depth * depth + weights.flow * flow + weights.empty * empty
+    return {"rgb": rgb, "depth": depth, "flow": flow, "empty": empty, "total": total}
+
+
+def input_depth_loss(estimate: Float[Tensor, "B H W"], measured: Float[Tensor, "B H W"], robot: Bool[Tensor, "B H W"],
+                     far: float) -> Tensor:
+    """Mean absolute error of the encoder's depth estimate over the input view's measured pixels,
+    half of it from the robot's pixels and half from the rest.
+
+    The robot covers a few percent of an image; unbalanced, the estimate would learn the table
+    and the backdrop and little of what matters. Beyond ``far`` (the backdrop) the target is
+    ``far``, the most the estimate can say. An absolute error, not a squared one, keeps depth
+    edges sharp: at a silhouette the estimate would otherwise settle between the robot and
+    what lies behind it.
+    """
+    valid = measured > 0
+    error = (estimate - measured.clamp(max=far)).abs() / DEPTH_UNIT_M
+    return 0.5 * _masked_mean(error, valid & robot) + 0.5 * _masked_mean(error, valid & ~robot)

@@ -37,25 +37,34 @@ class RenderOutputs:
     flow: Float[Tensor, "B R 2"] | None
     surface: Float[Tensor, "B R 3"]  # the expected surface point (world)
     jacobian: Float[Tensor, "B R 3 n"]  # composited Jacobian at the surface (world)
+    weights: Float[Tensor, "B R S"] | None = None  # compositing weights of the samples (for sample-level losses)
+
+
+def _per_ray(value: float | Tensor, shape: tuple[int, int]) -> Tensor:
+    """A bound given for all rays (a float) or per ray (B, R), as (B, R, 1)."""
+    return torch.as_tensor(value, dtype=torch.float32).expand(shape)[..., None]
 
 
 @shaped
-def stratified_depths(near: float, far: float, shape: tuple[int, int], samples: int, *, jitter: bool,
-                      generator: torch.Generator | None = None) -> Float[Tensor, "B R S"]:
-    """``samples`` z-depths per ray, one in each of equal bins of [near, far] (random within it if jitter)."""
-    edges = torch.linspace(near, far, samples + 1)
-    low, width = edges[:-1], edges[1:] - edges[:-1]
+def stratified_depths(near: float | Tensor, far: float | Tensor, shape: tuple[int, int], samples: int, *,
+                      jitter: bool, generator: torch.Generator | None = None) -> Float[Tensor, "B R S"]:
+    """``samples`` z-depths per ray, one in each of equal bins of [near, far] (random within it if jitter).
+
+    ``near`` and ``far`` are one value for all rays or one per ray (B, R).
+    """
     offset = torch.rand(*shape, samples, generator=generator) if jitter else torch.full((*shape, samples), 0.5)
-    return low + offset * width
+    near, far = _per_ray(near, shape), _per_ray(far, shape)
+    return near + (far - near) * (torch.arange(samples, dtype=torch.float32) + offset) / samples
 
 
 @shaped
-def depths_around(depth: Float[Tensor, "B R"], valid: Tensor, samples: int, sigma: float, near: float, far: float,
-                  generator: torch.Generator | None = None) -> Float[Tensor, "B R S"]:
+def depths_around(depth: Float[Tensor, "B R"], valid: Tensor, samples: int, sigma: float, near: float | Tensor,
+                  far: float | Tensor, generator: torch.Generator | None = None) -> Float[Tensor, "B R S"]:
     """Samples drawn around a measured depth (uniform over [near, far] where it is invalid)."""
+    near, far = _per_ray(near, depth.shape), _per_ray(far, depth.shape)
     around = depth[..., None] + sigma * torch.randn(*depth.shape, samples, generator=generator)
     uniform = near + (far - near) * torch.rand(*depth.shape, samples, generator=generator)
-    return torch.where(valid[..., None], around, uniform).clamp(near, far)
+    return torch.minimum(torch.maximum(torch.where(valid[..., None], around, uniform), near), far)
 
 
 @shaped
@@ -89,11 +98,13 @@ def composite_weights(density: Float[Tensor, "B R S"], depths: Float[Tensor, "B 
 
 def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tensor, *,
                 delta: Tensor | None = None, target_K: Tensor | None = None,
-                target_world_from_camera: Tensor | None = None) -> RenderOutputs:
+                target_world_from_camera: Tensor | None = None, backdrop: Tensor | None = None) -> RenderOutputs:
     """Render rays (B, R) at the given sorted sample depths (B, R, S).
 
     With ``delta`` (B, n) and the target camera, also renders the flow the command change
-    would cause in that camera.
+    would cause in that camera. ``backdrop`` (B, R): the depth at which what a ray did not
+    hit is rendered (the end of its sampled stretch), so a half-transparent ray's depth is
+    not pulled towards the camera.
     """
     batch, rays, samples = depths.shape
     points = origins[:, :, None, :] + depths[..., None] * directions[:, :, None, :]
@@ -103,6 +114,8 @@ def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tenso
     opacity = weights.sum(-1)
     rgb = (weights[..., None] * outputs.rgb.reshape(batch, rays, samples, 3)).sum(-2)
     depth = (weights * depths).sum(-1)
+    if backdrop is not None:
+        depth = depth + (1.0 - opacity) * backdrop
     normalised = weights / opacity.clamp(min=1e-6)[..., None]
     surface = (normalised[..., None] * points).sum(-2)
     jacobian = outputs.jacobian.reshape(batch, rays, samples, 3, -1)
@@ -114,12 +127,16 @@ def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tenso
         before, _ = project(surface, target_K, target_world_from_camera)
         after, _ = project(moved, target_K, target_world_from_camera)
         flow = after - before
-    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian)
+    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian, weights)
 
 
-def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, near: float, far: float, *,
-                          coarse: int, fine: int, **flow_kwargs) -> RenderOutputs:
-    """Inference: a coarse pass without gradients places the fine samples; one pass renders all."""
+def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, near: float | Tensor,
+                          far: float | Tensor, *, coarse: int, fine: int, **flow_kwargs) -> RenderOutputs:
+    """Inference: a coarse pass without gradients places the fine samples; one pass renders all.
+
+    ``near`` and ``far``: one value for all rays or one per ray (B, R); what a ray does not
+    hit is rendered at its ``far``.
+    """
     shape = origins.shape[:2]
     coarse_depths = stratified_depths(near, far, shape, coarse, jitter=False)
     with torch.no_grad():
@@ -128,4 +145,5 @@ def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, nea
         weights = composite_weights(first.density.reshape(*shape, coarse), coarse_depths, directions.norm(dim=-1))
         fine_depths = importance_depths(coarse_depths, weights, fine)
     depths, _ = torch.sort(torch.cat([coarse_depths, fine_depths], -1), -1)
-    return render_rays(query, origins, directions, depths, **flow_kwargs)
+    backdrop = _per_ray(far, shape)[..., 0]
+    return render_rays(query, origins, directions, depths, backdrop=backdrop, **flow_kwargs)

@@ -33,9 +33,10 @@ from njf_data.jsonio import write_json_atomic
 from njf_data.shards import ShardDataset, ShardIndex
 from njf_data.stages import dataset_status
 from njf_model.batch import StepBatch, collate, make_batch
+from njf_model.bounds import robot_box_from_shards
 from njf_model.config import TrainConfig, from_json, to_json
 from njf_model.field import FieldConfig, NeuralJacobianField
-from njf_model.losses import LossWeights, rendering_losses
+from njf_model.losses import LossWeights, input_depth_loss, rendering_losses
 from njf_model.render import render_rays
 
 
@@ -50,8 +51,13 @@ class TrainingStep(nn.Module):
         encoding = self.field.encode(batch.input_images, batch.input_K, batch.input_world_from_camera)
         outputs = render_rays(lambda points: self.field.query(encoding, points), batch.origins, batch.directions,
                               batch.depths, delta=batch.delta, target_K=batch.target_K,
-                              target_world_from_camera=batch.target_world_from_camera)
-        return rendering_losses(outputs, batch.targets, self.weights)
+                              target_world_from_camera=batch.target_world_from_camera, backdrop=batch.backdrop)
+        losses = rendering_losses(outputs, batch.targets, self.weights)
+        if encoding.depth is not None:
+            losses["input_depth"] = input_depth_loss(self.field.depth_estimate(encoding), batch.input_depth,
+                                                     batch.input_mask, self.field.config.far_m)
+            losses["total"] = losses["total"] + self.weights.input_depth * losses["input_depth"]
+        return losses
 
 
 class SampleStream:
@@ -183,11 +189,18 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         torch.set_num_threads(config.threads)
 
     near, far, typical_depth, scale = scene_bounds(index, config)
+    box = robot_box_from_shards(ShardIndex.open(folder), margin_m=config.robot_box_margin_m) if config.robot_box else None
+    box_tensors = None if box is None else (torch.tensor(box[0]), torch.tensor(box[1]))
+    world_coordinates = {} if box is None else {"world_centre_m": tuple((np.add(box[0], box[1]) / 2).tolist()),
+                                                "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
+    if config.model.coordinates not in ("camera", "world") or (config.model.coordinates == "world" and box is None):
+        raise NjfError(f"model.coordinates={config.model.coordinates!r}: use 'camera', or 'world' with robot_box=true")
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
-                               **asdict(config.model))
+                               near_m=near, far_m=far, **world_coordinates, **asdict(config.model))
     torch.manual_seed(config.seed)
     field = NeuralJacobianField(field_config)
-    step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight))
+    step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight,
+                                                     config.input_depth_weight, config.empty_weight))
     model = torch.nn.parallel.DistributedDataParallel(step_module) if world > 1 else step_module
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     start, epoch, position = 0, 0, 0
@@ -206,7 +219,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         write_json_atomic(run / "model.json", {
             "field": asdict(field_config), "command_names": index["command_names"],
             "command_normalisation": index["command_normalisation"], "resolution": index["resolution"],
-            "near_m": near, "far_m": far, "inference_coarse_samples": config.inference_coarse_samples,
+            "near_m": near, "far_m": far, "robot_box": None if box is None else {"low": box[0], "high": box[1]},
+            "inference_coarse_samples": config.inference_coarse_samples,
             "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root.resolve()),
             "shard_inputs": index["inputs"],
             "sources": index["sources"]})
@@ -224,7 +238,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                            fine=config.fine_samples, near=near, far=far, depth_sigma=config.depth_sigma_m,
                            background_probability=config.background_probability,
                            patch_probability=config.patch_probability, generator=generator,
-                           input_view_fraction=config.input_view_fraction)
+                           input_view_fraction=config.input_view_fraction, box=box_tensors)
         losses = model(batch)
         if not torch.isfinite(losses["total"]):
             last = latest_checkpoint(run)

@@ -290,10 +290,15 @@ def write_point_cloud(path: Path, points: np.ndarray, colours: np.ndarray) -> No
     """A coloured PLY through open3d (written to a temporary name, then renamed)."""
     import open3d as o3d
 
+    partial = Path(path).with_name(Path(path).stem + ".partial.ply")
+    if len(points) == 0:  # nothing rendered opaque (an untrained model): a valid, empty cloud, which open3d will not write
+        properties = "".join(f"property double {name}\n" for name in ("x", "y", "z", "red", "green", "blue"))
+        partial.write_text(f"ply\nformat ascii 1.0\nelement vertex 0\n{properties}end_header\n")
+        partial.replace(path)
+        return
     cloud = o3d.geometry.PointCloud()
     cloud.points = o3d.utility.Vector3dVector(points.astype(np.float64))
     cloud.colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1).astype(np.float64))
-    partial = Path(path).with_name(Path(path).stem + ".partial.ply")
     if not o3d.io.write_point_cloud(str(partial), cloud, write_ascii=False):
         raise NjfError(f"open3d could not write {path}")
     partial.replace(path)

@@ -1,0 +1,75 @@
+"""Where the robot can be: an axis-aligned box in the world, and each ray's stretch inside it.
+
+The field is only worth sampling where the robot may stand. Training finds the box from the
+training shards themselves (no ground truth): the robot masks' pixels with valid depth are
+lifted into the world through each camera, and robust quantiles per axis, padded by a margin,
+bound them. Every ray is then sampled between its entry into and exit from the box, a few
+tens of centimetres instead of the whole near-far range, so the same samples are several
+times denser where the surface is; a ray that misses the box sees nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from njf_data.errors import NjfError
+from njf_data.shards import ShardIndex
+from njf_data.shards.loader import to_tensors
+from njf_model.shapes import Float, Tensor, shaped
+
+
+def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, points_per_image: int = 2000,
+              seed: int = 0) -> tuple[list[float], list[float]]:
+    """(low, high) world corners of the box holding the robot pixels of ``samples`` (loader dicts).
+
+    Masks carry a few wrong pixels (often background at silhouettes, metres away); the
+    ``quantile`` of the lifted points on either side of each axis ignores them.
+    """
+    rng = np.random.default_rng(seed)
+    lifted = []
+    for sample in samples:
+        depth, mask = sample["depth"].numpy(), sample["mask"].numpy()
+        K, pose = sample["K"].numpy().astype(np.float64), sample["world_from_camera"].numpy().astype(np.float64)
+        for c in range(depth.shape[0]):
+            ys, xs = np.nonzero(mask[c] & (depth[c] > 0))
+            if len(xs) > points_per_image:
+                keep = rng.choice(len(xs), points_per_image, replace=False)
+                ys, xs = ys[keep], xs[keep]
+            z = depth[c][ys, xs].astype(np.float64)
+            camera = np.stack([(xs - K[c, 0, 2]) / K[c, 0, 0] * z, (ys - K[c, 1, 2]) / K[c, 1, 1] * z, z], -1)
+            lifted.append(camera @ pose[c, :3, :3].T + pose[c, :3, 3])
+    points = np.concatenate(lifted) if lifted else np.zeros((0, 3))
+    if len(points) < 10:
+        raise NjfError("the shards' robot masks hold too few pixels with valid depth to bound the robot; "
+                       "check the segment stage (`njf eval-motion`) or give --set robot_box=false")
+    low = np.quantile(points, quantile, axis=0) - margin_m
+    high = np.quantile(points, 1 - quantile, axis=0) + margin_m
+    return low.tolist(), high.tolist()
+
+
+def robot_box_from_shards(index: ShardIndex, *, count: int = 48, margin_m: float = 0.03
+                          ) -> tuple[list[float], list[float]]:
+    """The box from ``count`` training samples spread evenly over the shard set (the same on every rank)."""
+    train = [e for e in index.index["samples"] if index.index["shards"][e["shard"]]["split"] == "train"]
+    chosen = train[::max(1, len(train) // count)][:count]
+    return robot_box([to_tensors(index.read(e["episode"], e["step"])) for e in chosen], margin_m=margin_m)
+
+
+@shaped
+def ray_box_bounds(origins: Float[Tensor, "*batch R 3"], directions: Float[Tensor, "*batch R 3"],
+                   low: Float[Tensor, "3"], high: Float[Tensor, "3"], near: float, far: float
+                   ) -> tuple[Float[Tensor, "*batch R"], Float[Tensor, "*batch R"], Tensor]:
+    """(entry, exit, hit) ray parameters of each ray's stretch inside the box and [near, far].
+
+    The slab method: the intersection of the three intervals where the ray lies between each
+    pair of planes. A ray that misses gets a tiny interval at ``near`` and ``hit`` False.
+    """
+    safe = torch.where(directions.abs() < 1e-9, torch.full_like(directions, 1e-9), directions)
+    t_low, t_high = (low - origins) / safe, (high - origins) / safe
+    entry = torch.minimum(t_low, t_high).amax(-1).clamp(min=near)
+    exit_ = torch.maximum(t_low, t_high).amin(-1).clamp(max=far)
+    hit = exit_ > entry + 1e-3
+    entry = torch.where(hit, entry, torch.full_like(entry, near))
+    exit_ = torch.where(hit, exit_, entry + 1e-3)
+    return entry, exit_, hit
