@@ -14,6 +14,7 @@ import click
 
 from njf_cli import calibrate_commands, capture_commands, dataset_commands, shard_commands, train_commands
 from njf_cli import control_commands, eval_commands, export_commands, motion_commands
+from njf_cli import demo_commands
 from njf_cli.common import AppContext
 from njf_data import __version__
 from njf_data.errors import NjfError
@@ -43,6 +44,7 @@ train_commands.register(cli)
 eval_commands.register(cli)
 control_commands.register(cli)
 export_commands.register(cli)
+demo_commands.register(cli)
 
 
 def main(argv: list[str] | None = None) -> None:

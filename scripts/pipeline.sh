@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# The whole pipeline on the bundled sim, stage by stage, at a size that runs in minutes on two
-# cores: capture (with a calibration session), calibrate, flow, masks, tracks, shards, a short
-# training run and its evaluation. `njf demo` will replace this script (issue 12).
+# The pipeline on the bundled sim as the individual commands, stage by stage, at a size that runs
+# in minutes on two cores: capture (with a calibration session), calibrate, flow, masks, tracks,
+# shards, a short training run and its evaluation. `njf demo` runs the same stages (plus pictures
+# and closed-loop control) in one command and writes an HTML report; this script shows the
+# commands one by one, for reading or adapting (docs/demo.md).
 #   bash scripts/pipeline.sh [DATASET_DIR] [ROBOT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
