@@ -9,8 +9,8 @@ The reference: the task's scripted command sequence (standing in for teleoperati
 the sim and seen by the control camera. Its points are the tracker's: a grid of queries on its
 first frame chained through its frames with DIS flow (:func:`njf_data.motion.tracking.track_points`),
 kept where the robot moves. At run time the current position of every reference point is found
-by tracking it from the current reference frame into the live frame (forward flow, checked by
-tracking back: a point that does not return within ``fb_px`` is not visible), so the desired
+by tracking it from the current reference frame into the live frame (pyramidal Lucas-Kanade on the
+points, checked by tracking back: a point that does not return within ``fb_px`` is not visible), so the desired
 motion never accumulates chaining drift. The loop first brings the robot to the reference's first
 frame, then advances one reference step whenever the RMS desired motion is under the task's
 ``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``.
@@ -31,6 +31,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
 
+import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -233,17 +234,27 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
                      task.commands.copy())
 
 
-def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, flow, fb_px: float = 1.0):
+# Pyramidal Lucas-Kanade on the reference points only: a window per point instead of two dense
+# flow fields per loop step (DIS forward and back at the tracking resolution took ~150 ms of a
+# ~170 ms step; LK on 200 points takes a few ms), and a patch tracker follows a thin link better
+# than a dense field smoothed over its background.
+LK_PARAMS = {"winSize": (21, 21), "maxLevel": 3,
+             "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)}
+
+
+def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0):
     """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
     from reference frame k and checked by tracking back."""
-    ref = reference.gray[k]
-    as_rgb = lambda g: np.repeat(g[..., None], 3, -1)  # noqa: E731
-    queries = views.to_track(reference.tracks[:, k]).astype(np.float32)
-    zeros = np.zeros(len(queries), np.int32)
-    forward = track_points(np.stack([ref, live_gray]), flow(as_rgb(ref), as_rgb(live_gray))[None], zeros, queries)
-    live = forward.positions[:, 1]
-    back = track_points(np.stack([live_gray, ref]), flow(as_rgb(live_gray), as_rgb(ref))[None], zeros, live)
-    ok = forward.visible[:, 1] & (np.linalg.norm(back.positions[:, 1] - queries, axis=1) < fb_px * views.scale)
+    ref = np.ascontiguousarray(reference.gray[k])
+    live_gray = np.ascontiguousarray(live_gray)
+    queries = views.to_track(reference.tracks[:, k]).astype(np.float32).reshape(-1, 1, 2)
+    live, found, _ = cv2.calcOpticalFlowPyrLK(ref, live_gray, queries, None, **LK_PARAMS)
+    back, found_back, _ = cv2.calcOpticalFlowPyrLK(live_gray, ref, live, None, **LK_PARAMS)
+    height, width = live_gray.shape
+    live = live.reshape(-1, 2)
+    inside = (live[:, 0] >= 0) & (live[:, 0] <= width - 1) & (live[:, 1] >= 0) & (live[:, 1] <= height - 1)
+    round_trip = np.linalg.norm(back.reshape(-1, 2) - queries.reshape(-1, 2), axis=1)
+    ok = (found.ravel() == 1) & (found_back.ravel() == 1) & inside & (round_trip < fb_px * views.scale)
     return views.to_model(live), ok
 
 
@@ -272,7 +283,6 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     world.robot = SimRobot(world.scene, seed=seed)
     world.robot.settle(max_time=3.0)
     u = np.zeros(len(world.low))
-    flow = dis_estimator()
     K_ref = len(reference.commands)
     njf = JacobianController(model, K, world_from_camera, params) if controller == "njf" else None
     baseline = BroydenController(len(reference.tracks), len(u), broyden, params) if controller == "broyden" else None
@@ -282,7 +292,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         step, rgb = result.steps, world.frame()
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
-        points, visible = locate(reference, k, live_gray, views, flow)
+        points, visible = locate(reference, k, live_gray, views)
         t_track = time.perf_counter() - start
         targets = reference.tracks[:, k]
         rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
