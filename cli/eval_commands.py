@@ -33,6 +33,8 @@ def _ratios(ctx, param, value: str | None):
 @click.option("--views", type=click.Choice(["all", "input"]), default="all",
               help="Render each input view into every camera, or only into itself.")
 @click.option("--max-samples", type=click.IntRange(min=1), help="Evaluate only the first N samples of the split.")
+@click.option("--step", "checkpoint_step", type=click.IntRange(min=1),
+              help="Evaluate the checkpoint saved at this step (default: the latest).")
 @click.option("--occlusion-sweep", is_flag=True, help="Also measure depth error vs black-patch mask ratio "
               "(Extended Data Fig. 6) and plot it.")
 @click.option("--ratios", callback=_ratios, help="Mask ratios of the sweep [default: 0,0.1,...,0.6].")
@@ -43,7 +45,7 @@ def _ratios(ctx, param, value: str | None):
 @json_option
 @click.pass_obj
 def eval_depth_flow(app: AppContext, run: Path, dataset: Path | None, split: str, views: str, max_samples: int | None,
-                    occlusion_sweep: bool, ratios, seed: int, out: Path | None, quiet: bool, as_json: bool) -> None:
+                    checkpoint_step: int | None, occlusion_sweep: bool, ratios, seed: int, out: Path | None, quiet: bool, as_json: bool) -> None:
     """Depth, flow and Jacobian errors of RUN on held-out data (Extended Data Table 2)."""
     from njf_model.evaluate import SWEEP_RATIOS, EvalOptions, evaluate
     from njf_model.evaluate_report import TABLE_HEADER, table_rows, write_report
@@ -57,7 +59,7 @@ def eval_depth_flow(app: AppContext, run: Path, dataset: Path | None, split: str
         if not quiet and not as_json:
             click.echo(f"eval: sample {done}/{total}", err=True)
 
-    document = evaluate(run, dataset, options, progress=progress)
+    document = evaluate(run, dataset, options, progress=progress, checkpoint_step=checkpoint_step)
     paths = write_report(document, out or run)
     if as_json:
         print_json(document)

@@ -336,11 +336,18 @@ def _jacobian_summary(records: list[dict], command_names: list[str]) -> dict | N
 
 
 def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: EvalOptions | None = None,
-             progress=None) -> dict:
-    """Evaluate a run on a split of its dataset; returns the metrics document (metrics.schema.json)."""
+             progress=None, checkpoint_step: int | None = None) -> dict:
+    """Evaluate a run (its latest checkpoint, or the one saved at ``checkpoint_step``) on a split of
+    its dataset; returns the metrics document (metrics.schema.json)."""
     options = options or EvalOptions()
     run = Path(run)
-    model = TrainedModel.load(run)
+    checkpoint = None
+    if checkpoint_step is not None:
+        checkpoint = run / "checkpoints" / f"step-{checkpoint_step:06d}.pt"
+        if not checkpoint.is_file():
+            saved = sorted(p.stem.removeprefix("step-").lstrip("0") for p in (run / "checkpoints").glob("step-*.pt"))
+            raise NjfError(f"{run} has no checkpoint saved at step {checkpoint_step}; saved: {', '.join(saved) or 'none'}")
+    model = TrainedModel.load(run, checkpoint)
     dataset_root = Path(dataset_root or model.meta["dataset"])
     evaluator = Evaluator(model, dataset_root, options)
     started = time.perf_counter()

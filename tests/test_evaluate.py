@@ -192,3 +192,11 @@ def test_clear_errors(run: Path, tmp_path: Path, capsys) -> None:
     assert njf("visualize", run, "--sample", "episode-0000:0", "--camera", "nope") == 1
     assert "choose one of cam00, cam01" in capsys.readouterr().err
     assert njf("eval-depth-flow", run, "--ratios", "0,0.2") == 2
+
+
+def test_a_chosen_checkpoint_is_evaluated_and_a_missing_one_is_one_clear_error(run: Path, capsys) -> None:
+    assert njf("eval-depth-flow", run, "--step", "3", "--max-samples", "1", "--views", "input", "--json") == 1
+    assert "no checkpoint saved at step 3; saved: 4" in capsys.readouterr().err
+    assert njf("eval-depth-flow", run, "--step", "4", "--max-samples", "1", "--views", "input", "--json",
+               "--out", run / "step-4") == 0
+    assert json.loads(capsys.readouterr().out)["checkpoint_step"] == 4
