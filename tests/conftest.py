@@ -7,6 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Tests assert behaviour, never timing (speed lives in benchmarks/): no per-example deadline, which
+# a loaded 2-core machine would otherwise turn into spurious failures.
+settings.register_profile("njf", deadline=None)
+settings.load_profile("njf")
 
 TESTS_DIR = Path(__file__).parent
 sys.path.insert(0, str(TESTS_DIR))  # so spawned workers and subprocesses can import toy_stages
