@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from njf_model.augment import randomise_input
-from njf_model.bounds import ray_box_bounds
+from njf_model.bounds import ray_bounds
 from njf_model.cameras import pixel_rays
 from njf_model.losses import RayTargets
 from njf_model.render import depths_around, stratified_depths
@@ -97,14 +97,11 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     def at_pixels(images: torch.Tensor) -> torch.Tensor:
         return images[rows, targets][rows[:, None], y, x]
 
-    if box is None:
-        entry, exit_ = torch.full((size, rays), near), torch.full((size, rays), far)
-    else:
-        entry, exit_, _ = ray_box_bounds(origins, directions, box[0], box[1], near, far)
+    entry, exit_, _ = ray_bounds(origins, directions, box, near, far)
     depth = at_pixels(batch["depth"])
     flow = at_pixels(batch["flow"])
     inside = (depth >= entry - depth_sigma) & (depth <= exit_ + depth_sigma)
-    empty = (depth > exit_ + depth_sigma) & ~inside
+    empty = depth > exit_ + depth_sigma
     ray_targets = RayTargets(rgb=at_pixels(batch["rgb"]).float() / 255.0, depth=depth,
                              depth_valid=(depth > 0) & inside, flow=flow,
                              flow_valid=torch.isfinite(flow).all(-1) & ~empty, empty=empty)

@@ -57,14 +57,19 @@ def robot_box_from_shards(index: ShardIndex, *, count: int = 48, margin_m: float
 
 
 @shaped
-def ray_box_bounds(origins: Float[Tensor, "*batch R 3"], directions: Float[Tensor, "*batch R 3"],
-                   low: Float[Tensor, "3"], high: Float[Tensor, "3"], near: float, far: float
-                   ) -> tuple[Float[Tensor, "*batch R"], Float[Tensor, "*batch R"], Tensor]:
-    """(entry, exit, hit) ray parameters of each ray's stretch inside the box and [near, far].
+def ray_bounds(origins: Float[Tensor, "*batch R 3"], directions: Float[Tensor, "*batch R 3"],
+               box: tuple[Tensor, Tensor] | None, near: float, far: float
+               ) -> tuple[Float[Tensor, "*batch R"], Float[Tensor, "*batch R"], Tensor]:
+    """(entry, exit, hit) ray parameters of each ray's stretch inside ``box`` (low, high world
+    corners) and [near, far]; without a box, every ray spans [near, far] and hits.
 
     The slab method: the intersection of the three intervals where the ray lies between each
     pair of planes. A ray that misses gets a tiny interval at ``near`` and ``hit`` False.
     """
+    shape = origins.shape[:-1]
+    if box is None:
+        return torch.full(shape, float(near)), torch.full(shape, float(far)), torch.ones(shape, dtype=torch.bool)
+    low, high = box
     safe = torch.where(directions.abs() < 1e-9, torch.full_like(directions, 1e-9), directions)
     t_low, t_high = (low - origins) / safe, (high - origins) / safe
     entry = torch.minimum(t_low, t_high).amax(-1).clamp(min=near)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from njf_model.bounds import ray_bounds
 from njf_model.cameras import pixel_rays, to_camera
 from njf_model.render import Query, render_coarse_to_fine, render_rays
 
@@ -148,19 +149,16 @@ def projection_jacobians(points: torch.Tensor, jacobians: torch.Tensor, K: torch
 @torch.no_grad()
 def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, far: float, *,
                       depth_guess: np.ndarray | None = None, coarse: int = 64, fine: int = 16,
-                      guided: int = 8, guide_width_m: float = 0.03, bounds=None):
+                      guided: int = 8, guide_width_m: float = 0.03, box=None):
     """Render the rays through ``pixels`` (N, 2): (surface (N, 3), Jacobian (N, 3, n) world,
     z-depth (N,), opacity (N,)) as torch tensors. With ``depth_guess`` (N,) (NaN where unknown),
     guessed rays take ``guided`` evenly spaced depths within ``guide_width_m`` of the guess.
-    ``bounds(origins, directions) -> (entry, exit)`` narrows each ray's stretch (the run's robot
-    box, :meth:`TrainedModel.ray_bounds`); without it every ray spans [near, far]."""
+    ``box`` (low, high world corners: the run's robot box, ``TrainedModel.box``) narrows each ray's
+    stretch (:func:`njf_model.bounds.ray_bounds`); without it every ray spans [near, far]."""
     K, pose = torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(world_from_camera, dtype=torch.float32)
     pixels = torch.as_tensor(np.asarray(pixels), dtype=torch.float32)
     origins, directions = pixel_rays(K[None], pose[None], pixels[None])
-    if bounds is None:
-        entry, exit_ = torch.full(origins.shape[:2], float(near)), torch.full(origins.shape[:2], float(far))
-    else:
-        entry, exit_ = bounds(origins, directions)
+    entry, exit_, _ = ray_bounds(origins, directions, box, near, far)
     N = pixels.shape[0]
     surface, jacobian = torch.zeros(N, 3), None
     depth, opacity = torch.zeros(N), torch.zeros(N)
@@ -227,7 +225,7 @@ class JacobianController:
         surface, J3, depth, opacity = surface_jacobians(
             lambda x: self.model.field.query(encoding, x), self._K_t, self._pose_t, points, self.model.near,
             self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
-            guided=p.guided_samples, guide_width_m=p.guide_width_m, bounds=getattr(self.model, "ray_bounds", None))
+            guided=p.guided_samples, guide_width_m=p.guide_width_m, box=self.model.box)
         hit = opacity.numpy() >= np.where(np.isfinite(guess) if guess is not None else False,
                                           p.min_guided_opacity, p.min_opacity)
         previous = guess if guess is not None else np.full(len(points), np.nan)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from njf_data.errors import NjfError
-from njf_model.bounds import ray_box_bounds
+from njf_model.bounds import ray_bounds
 from njf_model.cameras import pixel_rays, to_camera
 from njf_model.field import Encoding, FieldConfig, FieldOutputs, NeuralJacobianField
 from njf_model.render import render_coarse_to_fine
@@ -64,14 +64,6 @@ class TrainedModel:
         box = meta.get("robot_box")
         self.box = None if box is None else (torch.tensor(box["low"]), torch.tensor(box["high"]))
 
-    def ray_bounds(self, origins: torch.Tensor, directions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(entry, exit) of each ray (B, R) into the run's robot box and [near, far] (the whole range
-        for runs trained without a box)."""
-        if self.box is None:
-            shape = origins.shape[:-1]
-            return torch.full(shape, float(self.near)), torch.full(shape, float(self.far))
-        entry, exit_, _ = ray_box_bounds(origins, directions, *self.box, self.near, self.far)
-        return entry, exit_
 
     @classmethod
     def load(cls, run: Path | str, checkpoint: Path | str | None = None) -> TrainedModel:
@@ -111,13 +103,8 @@ class TrainedModel:
         K, pose, pixels = _tensor(K)[None], _tensor(world_from_camera)[None], _tensor(pixels)
         delta = None if delta is None else _tensor(delta)[None]
         origins, directions = pixel_rays(K, pose, pixels[None])
-        if self.box is None:
-            entry, exit_ = self.ray_bounds(origins, directions)
-            hit = torch.ones(pixels.shape[0], dtype=torch.bool)
-        else:
-            entry, exit_, hit = ray_box_bounds(origins, directions, *self.box, self.near, self.far)
-            hit = hit[0]
-        n, rows = pixels.shape[0], torch.nonzero(hit).flatten()
+        entry, exit_, hit = ray_bounds(origins, directions, self.box, self.near, self.far)
+        n, rows = pixels.shape[0], torch.nonzero(hit[0]).flatten()
         out = Rendered(depth=exit_[0].clone(), opacity=torch.zeros(n), rgb=torch.zeros(n, 3),
                        surface=origins[0] + exit_[0, :, None] * directions[0],
                        jacobian=torch.zeros(n, 3, len(self.command_names)),

@@ -37,7 +37,6 @@ class RenderOutputs:
     flow: Float[Tensor, "B R 2"] | None
     surface: Float[Tensor, "B R 3"]  # the expected surface point (world)
     jacobian: Float[Tensor, "B R 3 n"]  # composited Jacobian at the surface (world)
-    weights: Float[Tensor, "B R S"] | None = None  # compositing weights of the samples (for sample-level losses)
 
 
 def _per_ray(value: float | Tensor, shape: tuple[int, int]) -> Tensor:
@@ -127,7 +126,7 @@ def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tenso
         before, _ = project(surface, target_K, target_world_from_camera)
         after, _ = project(moved, target_K, target_world_from_camera)
         flow = after - before
-    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian, weights)
+    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian)
 
 
 def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, near: float | Tensor,
