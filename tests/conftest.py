@@ -93,6 +93,15 @@ def njf_output(capsys, *args) -> tuple[int, str, str]:
 FINGER_128 = ["--robot", "finger", "--cameras", "3", "--width", "128", "--height", "96", "--calibration-views", "0"]
 
 
+def tiny_finger_shards(root: Path, *, cameras: int, steps: int) -> Path:
+    """A finger dataset of 3 episodes at 64x48, sharded at 32x24 from the sim's truth (a third held out):
+    the smallest data a model test trains on."""
+    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", cameras, "--width", "64", "--height", "48",
+               "--episodes", "3", "--steps", steps, "--calibration-views", "0", "--quiet") == 0
+    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE_SOURCES, "--quiet") == 0
+    return root
+
+
 @pytest.fixture
 def dataset(tmp_path: Path) -> Dataset:
     return make_dataset(tmp_path / "ds")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ORACLE_SOURCES, njf
+from conftest import njf, tiny_finger_shards
 from njf_model.broyden import BroydenController
 from njf_model.cameras import project
 from njf_model.control import ControlParams, box_qp, projection_jacobians, solve, surface_jacobians
@@ -19,7 +19,6 @@ TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_
         "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
         "model.encoder_widths=[8,16,16]", "--set", "log_every=20", "--set", "checkpoint_every=20",
         "--set", "inference_coarse_samples=16", "--set", "inference_fine_samples=8"]
-ORACLE = ORACLE_SOURCES
 K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
 POSE = torch.eye(4)
 
@@ -101,10 +100,7 @@ def test_broyden_learns_a_linear_plant() -> None:
 
 @pytest.fixture(scope="module")
 def finger_run(tmp_path_factory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("control") / "finger"
-    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "3", "--width", "64", "--height", "48",
-               "--episodes", "3", "--steps", "6", "--calibration-views", "0", "--quiet") == 0
-    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
+    root = tiny_finger_shards(tmp_path_factory.mktemp("control") / "finger", cameras=3, steps=6)
     run = root.parent / "run"
     assert njf("train", root, "--out", run, "--steps", "20", *TINY, "--quiet") == 0
     return root, run

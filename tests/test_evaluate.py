@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import ORACLE_SOURCES, njf
+from conftest import njf, tiny_finger_shards
 from njf_data.jsonio import validate
 from njf_data.shards import ShardIndex
 from njf_data.shards import resample
@@ -22,16 +22,12 @@ TINY = ["--set", "batch_size=2", "--set", "rays_per_image=64", "--set", "coarse_
         "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
         "model.encoder_widths=[8,16,16]", "--set", "checkpoint_every=4", "--set", "log_every=2",
         "--set", "inference_coarse_samples=12", "--set", "inference_fine_samples=4"]
-ORACLE = ORACLE_SOURCES
 SIZE = (32, 24)
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("eval") / "finger"
-    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "64", "--height", "48",
-               "--episodes", "3", "--steps", "4", "--calibration-views", "0", "--quiet") == 0
-    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
+    root = tiny_finger_shards(tmp_path_factory.mktemp("eval") / "finger", cameras=2, steps=4)
     out = root.parent / "run"
     assert njf("train", root, "--out", out, "--steps", "4", *TINY, "--quiet") == 0
     return out

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ORACLE_SOURCES, njf
+from conftest import ORACLE_SOURCES, njf, tiny_finger_shards
 from njf_data.dataset import Dataset
 from njf_data.shards import ShardIndex
 from njf_model.cameras import pixel_rays, project
@@ -29,11 +29,7 @@ ORACLE = ORACLE_SOURCES
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("model") / "finger"
-    assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "3", "--width", "64", "--height", "48",
-               "--episodes", "3", "--steps", "6", "--calibration-views", "0", "--quiet") == 0
-    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
-    return root
+    return tiny_finger_shards(tmp_path_factory.mktemp("model") / "finger", cameras=3, steps=6)
 
 
 @pytest.fixture(scope="module")
