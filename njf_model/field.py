@@ -57,10 +57,11 @@ class FieldConfig:
 @dataclass
 class Encoding:
     """One encoded input view: its feature volume (already mapped into the MLP's input and skip
-    layers, see :class:`NeuralJacobianField`) and its camera."""
+    layers, see :class:`NeuralJacobianField`, with the depth estimate as its last channel when the
+    field has one, so one bilinear lookup per point serves both) and its camera."""
 
     features: Float[Tensor, "B F h w"]
-    depth: Float[Tensor, "B 1 h w"] | None  # the encoder's per-pixel depth estimate (m), if the field has one
+    depth: Float[Tensor, "B 1 h w"] | None  # the volume's last channel: the per-pixel depth estimate (m)
     K: Float[Tensor, "B 3 3"]
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
@@ -123,7 +124,8 @@ class NeuralJacobianField(nn.Module):
         depth = None
         if self.config.depth_prior:
             c = self.config
-            depth = c.near_m + (c.far_m - c.near_m) * torch.sigmoid(self.depth_head(features))
+            volume = torch.cat([volume, c.near_m + (c.far_m - c.near_m) * torch.sigmoid(self.depth_head(features))], 1)
+            depth = volume[:, -1:]
         return Encoding(volume, depth, K, world_from_camera, (images.shape[2], images.shape[1]))
 
     @shaped
@@ -139,8 +141,7 @@ class NeuralJacobianField(nn.Module):
         """σ, c and J at world points (B, N, 3)."""
         c = self.config
         camera_points = to_camera(points, encoding.world_from_camera)
-        volume = encoding.features if encoding.depth is None else torch.cat([encoding.features, encoding.depth], 1)
-        sampled = self._sample_features(volume, encoding, camera_points)
+        sampled = self._sample_features(encoding, camera_points)
         from_features, skip = sampled[..., :c.width], sampled[..., c.width:2 * c.width]
         if c.coordinates == "world":
             centred = (points - points.new_tensor(c.world_centre_m)) / c.world_scale_m
@@ -162,8 +163,8 @@ class NeuralJacobianField(nn.Module):
         rotation = encoding.world_from_camera[:, None, :3, :3]
         return FieldOutputs(density, rgb, rotation @ jacobian_camera)
 
-    def _sample_features(self, volume: Tensor, encoding: Encoding, camera_points: Tensor) -> Tensor:
-        """``volume`` (B, F, h, w), bilinearly, at the points' projections into the input view (zeros outside it)."""
+    def _sample_features(self, encoding: Encoding, camera_points: Tensor) -> Tensor:
+        """The feature volume, bilinearly, at the points' projections into the input view (zeros outside it)."""
         K = encoding.K
         z = camera_points[..., 2].clamp(min=1e-4)
         x = camera_points[..., 0] / z * K[:, None, 0, 0] + K[:, None, 0, 2]
@@ -171,5 +172,5 @@ class NeuralJacobianField(nn.Module):
         width, height = encoding.image_size
         # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
         grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
-        sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = F.grid_sample(encoding.features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return sampled[..., 0].transpose(1, 2)
