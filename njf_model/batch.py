@@ -34,6 +34,7 @@ class StepBatch:
     target_world_from_camera: torch.Tensor
     delta: torch.Tensor  # (B, n)
     targets: RayTargets
+    anchors: torch.Tensor  # (B, R, 3) the measured surface point of each ray (world; NaN where none is known)
 
 
 def collate(samples: list[dict]) -> dict:
@@ -105,10 +106,12 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     ray_targets = RayTargets(rgb=at_pixels(batch["rgb"]).float() / 255.0, depth=depth,
                              depth_valid=(depth > 0) & inside, flow=flow,
                              flow_valid=torch.isfinite(flow).all(-1) & ~empty, empty=empty)
+    measured = (depth > 0) & inside & ~empty
+    anchors = torch.where(measured[..., None], origins + depth[..., None] * directions, torch.nan)
     guided = depths_around(depth, (depth > 0) & inside, fine, depth_sigma, entry, exit_, generator=generator)
     sample_depths = torch.cat([stratified_depths(entry, exit_, (size, rays), coarse, jitter=True, generator=generator),
                                guided], -1)
     return StepBatch(input_images, batch["K"][rows, inputs], batch["world_from_camera"][rows, inputs],
                      batch["depth"][rows, inputs], batch["mask"][rows, inputs], origins,
                      directions, torch.sort(sample_depths, -1).values, exit_, target_K, target_pose, batch["delta"],
-                     ray_targets)
+                     ray_targets, anchors)

@@ -350,7 +350,7 @@ def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
     points = np.zeros(reference.tracks.shape[:2] + (3,))
     for k, image in enumerate(reference.images):
         encoding = model.encode(image, K, world_from_camera)
-        surface, *_ = surface_jacobians(lambda x: model.field.query(encoding, x), K, world_from_camera,
+        surface, *_ = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
                                         reference.tracks[:, k], model.near, model.far,
                                         coarse=model.coarse, fine=model.fine)
         points[:, k] = surface.numpy()

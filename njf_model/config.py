@@ -23,7 +23,10 @@ class ModelConfig:
     width: int = 96
     layers: int = 4
     frequencies: int = 6
-    jacobian_hidden: int = 64
+    jacobian_hidden: int = 128  # width of the Jacobian's hidden layers
+    jacobian: str = "surface"  # the Jacobian: an MLP of its own at each ray's surface point, or "samples": a head on
+    # the trunk at every sample, composited (the paper's form; njf_model/field.py)
+    jacobian_layers: int = 3  # hidden layers of the surface Jacobian's MLP
     depth_prior: bool = True  # the encoder estimates per-pixel depth and the MLP sees offsets from it
     coordinates: str = "world"  # points encoded in the robot box's world frame, or "camera" (the input camera's)
 

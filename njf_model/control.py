@@ -223,7 +223,7 @@ class JacobianController:
         start = time.perf_counter()
         guess = self.depth_guess if self.depth_guess is not None and len(self.depth_guess) == len(points) else None
         surface, J3, depth, opacity = surface_jacobians(
-            lambda x: self.model.field.query(encoding, x), self._K_t, self._pose_t, points, self.model.near,
+            self.model.field.bind(encoding), self._K_t, self._pose_t, points, self.model.near,
             self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
             guided=p.guided_samples, guide_width_m=p.guide_width_m, box=self.model.box)
         hit = opacity.numpy() >= np.where(np.isfinite(guess) if guess is not None else False,

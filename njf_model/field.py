@@ -6,12 +6,18 @@ encoding of x in the input camera's frame, and an MLP maps them to density σ, c
 Jacobian J (3 x n). Working in the input camera's frame makes the field a function of what
 the camera sees, not of where the camera stands.
 
-The Jacobian is a small MLP head on the shared trunk. A point's sensitivity to each command
-is tied to which part of the robot it belongs to, which the trunk already encodes for the
-geometry; a separate network would double the cost of every sample on this CPU budget. The
-head has its own hidden layer so it still has capacity when the trunk is frozen (the
-optional second training phase). J is predicted in the input camera's frame and rotated to
-the world.
+The Jacobian (``jacobian="surface"``, the default) is a separate MLP, queried once per ray at
+its surface point instead of at every sample along it. Flow is rendered from the composited
+surface point and its motion, Σ w (x + J δu) = x̄ + Σ w J δu, so only the composited
+Jacobian matters; where the weights concentrate at the surface, as they do once the geometry
+is learnt, that is the Jacobian at the surface point. Querying it there costs one evaluation
+per ray instead of one per sample (24 in training), which pays for a network of its own:
+features trained for density and colour carry too little of a point's kinematics (a head on
+the shared trunk learnt almost nothing of the flow, docs/training.md). It has its own
+projection of the image features and sees the same point encoding. ``jacobian="samples"``
+is the paper's form: a head on the shared trunk at every sample, predicted in the input
+camera's frame and rotated to the world (runs trained before the surface Jacobian existed
+load as this).
 """
 
 from __future__ import annotations
@@ -52,6 +58,8 @@ class FieldConfig:
     near_m: float = 0.3  # range of the encoder's per-pixel depth estimate
     far_m: float = 2.0
     depth_offset_scale_m: float = 0.05  # unit of a point's offset from that estimate, before encoding
+    jacobian: str = _ARCHITECTURE.jacobian  # "surface": own MLP at each ray's surface point; "samples": trunk head
+    jacobian_layers: int = _ARCHITECTURE.jacobian_layers  # hidden layers of the surface Jacobian's MLP
 
 
 @dataclass
@@ -62,6 +70,7 @@ class Encoding:
 
     features: Float[Tensor, "B F h w"]
     depth: Float[Tensor, "B 1 h w"] | None  # the volume's last channel: the per-pixel depth estimate (m)
+    jacobian_features: Float[Tensor, "B G h w"] | None  # the surface Jacobian's own projection of the features
     K: Float[Tensor, "B 3 3"]
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
@@ -71,7 +80,8 @@ class Encoding:
 class FieldOutputs:
     density: Float[Tensor, "B N"]  # per metre
     rgb: Float[Tensor, "B N 3"]  # in [0, 1]
-    jacobian: Float[Tensor, "B N 3 n"]  # world frame, metres per normalised command unit
+    jacobian: Float[Tensor, "B N 3 n"] | None  # world frame, metres per normalised command unit; None: ask
+    # the query's ``jacobian(points)`` at the surface points instead (the surface Jacobian, see above)
 
 
 def positional_encoding(x: Tensor, frequencies: int) -> Tensor:
@@ -107,14 +117,21 @@ class NeuralJacobianField(nn.Module):
         if config.depth_prior:
             self.depth_head = nn.Conv2d(config.feature_dim, 1, 1)
             self.offset_input = nn.Linear(1 + 2 * config.frequencies, config.width)
-        self.jacobian_head = nn.Sequential(nn.Linear(config.width, config.jacobian_hidden), nn.ReLU(inplace=True),
-                                           nn.Linear(config.jacobian_hidden, 3 * config.n_commands))
+        if config.jacobian not in ("surface", "samples"):
+            raise ValueError(f"model.jacobian must be 'surface' or 'samples', not {config.jacobian!r}")
+        if config.jacobian == "samples":
+            self.jacobian_head = nn.Sequential(nn.Linear(config.width, config.jacobian_hidden), nn.ReLU(inplace=True),
+                                               nn.Linear(config.jacobian_hidden, 3 * config.n_commands))
+            last = self.jacobian_head[-1]
+        else:
+            self.jacobian_network = SurfaceJacobian(config, encoded)
+            last = self.jacobian_network.output
         # Start half-opaque across the scene (σ·scale ≈ 2.3, opacity ≈ 0.9 over one scene scale), so
         # rays render the scene from the first step instead of first having to grow density.
         start_density = 2.3 / config.scene_scale_m / config.density_scale
         nn.init.constant_(self.density_head.bias, 1.0 + math.log(math.expm1(start_density)))
-        nn.init.zeros_(self.jacobian_head[-1].weight)  # start from "nothing moves"
-        nn.init.zeros_(self.jacobian_head[-1].bias)
+        nn.init.zeros_(last.weight)  # start from "nothing moves"
+        nn.init.zeros_(last.bias)
 
     @shaped
     def encode(self, images: UInt8[Tensor, "B H W 3"], K: Float[Tensor, "B 3 3"],
@@ -126,7 +143,16 @@ class NeuralJacobianField(nn.Module):
             c = self.config
             volume = torch.cat([volume, c.near_m + (c.far_m - c.near_m) * torch.sigmoid(self.depth_head(features))], 1)
             depth = volume[:, -1:]
-        return Encoding(volume, depth, K, world_from_camera, (images.shape[2], images.shape[1]))
+        jacobian_features = None
+        if self.config.jacobian == "surface":
+            jacobian_features = self.jacobian_network.feature_input(features)
+            if depth is not None:  # one lookup serves the Jacobian's features and the depth estimate
+                jacobian_features = torch.cat([jacobian_features, depth], 1)
+        return Encoding(volume, depth, jacobian_features, K, world_from_camera, (images.shape[2], images.shape[1]))
+
+    def bind(self, encoding: Encoding) -> "EncodedField":
+        """The field of one encoded image, as the renderer's query: ``query(points)``, ``query.jacobian(points)``."""
+        return EncodedField(self, encoding)
 
     @shaped
     def depth_estimate(self, encoding: Encoding) -> Float[Tensor, "B H W"]:
@@ -135,22 +161,55 @@ class NeuralJacobianField(nn.Module):
         return F.interpolate(encoding.depth, size=(height, width), mode="bilinear", align_corners=False)[:, 0]
 
     def jacobian_parameters(self) -> list[nn.Parameter]:
-        return list(self.jacobian_head.parameters())
+        """What the optional second phase trains: the Jacobian's own parameters."""
+        return list(self._jacobian_module().parameters())
+
+    def jacobian_parameter_prefix(self) -> str:
+        return "jacobian_head." if self.config.jacobian == "samples" else "jacobian_network."
+
+    def _jacobian_module(self) -> nn.Module:
+        return self.jacobian_head if self.config.jacobian == "samples" else self.jacobian_network
+
+    def _centred(self, points: Tensor, camera_points: Tensor) -> Tensor:
+        """Points in the frame the MLPs see: the robot box's world frame or the input camera's, about [-1, 1]."""
+        c = self.config
+        if c.coordinates == "world":
+            return (points - points.new_tensor(c.world_centre_m)) / c.world_scale_m
+        return (camera_points - camera_points.new_tensor([0.0, 0.0, c.scene_depth_m])) / c.scene_scale_m
+
+    def _offset_encoding(self, camera_points: Tensor, estimate: Tensor) -> Tensor:
+        """A point's offset from the depth estimate along its input ray, sine-encoded."""
+        c = self.config
+        offset = (camera_points[..., 2:3] - estimate) / c.depth_offset_scale_m
+        return positional_encoding(offset.clamp(-8.0, 8.0) / 8.0, c.frequencies)
+
+    def query_jacobian(self, encoding: Encoding, points: Float[Tensor, "B N 3"]) -> Float[Tensor, "B N 3 n"]:
+        """J at world points (B, N, 3), world frame, metres per normalised command unit."""
+        c = self.config
+        if c.jacobian == "samples":
+            return self.query(encoding, points).jacobian
+        camera_points = to_camera(points, encoding.world_from_camera)
+        sampled = _sample_volume(encoding.jacobian_features, encoding, camera_points)
+        first = self.jacobian_network.point_input(positional_encoding(self._centred(points, camera_points),
+                                                                      c.frequencies))
+        first = first + sampled[..., :c.jacobian_hidden]
+        if c.depth_prior:
+            first = first + self.jacobian_network.offset_input(self._offset_encoding(camera_points, sampled[..., -1:]))
+        jacobian = self.jacobian_network(first).unflatten(-1, (3, c.n_commands)) * c.jacobian_scale_m
+        if c.coordinates == "world":
+            return jacobian
+        return encoding.world_from_camera[:, None, :3, :3] @ jacobian
 
     def query(self, encoding: Encoding, points: Float[Tensor, "B N 3"]) -> FieldOutputs:
         """σ, c and J at world points (B, N, 3)."""
         c = self.config
         camera_points = to_camera(points, encoding.world_from_camera)
-        sampled = self._sample_features(encoding, camera_points)
+        sampled = _sample_volume(encoding.features, encoding, camera_points)
         from_features, skip = sampled[..., :c.width], sampled[..., c.width:2 * c.width]
-        if c.coordinates == "world":
-            centred = (points - points.new_tensor(c.world_centre_m)) / c.world_scale_m
-        else:
-            centred = (camera_points - camera_points.new_tensor([0.0, 0.0, c.scene_depth_m])) / c.scene_scale_m
-        first = self.point_input(positional_encoding(centred, c.frequencies)) + from_features
+        first = self.point_input(positional_encoding(self._centred(points, camera_points), c.frequencies))
+        first = first + from_features
         if c.depth_prior:
-            offset = (camera_points[..., 2:3] - sampled[..., -1:]) / c.depth_offset_scale_m
-            first = first + self.offset_input(positional_encoding(offset.clamp(-8.0, 8.0) / 8.0, c.frequencies))
+            first = first + self.offset_input(self._offset_encoding(camera_points, sampled[..., -1:]))
         h = F.relu(first)
         skip_at = len(self.trunk) // 2
         for i, layer in enumerate(self.trunk):
@@ -159,18 +218,55 @@ class NeuralJacobianField(nn.Module):
             h = F.relu(layer(h)) + h  # residual: trains faster from scratch
         density = F.softplus(self.density_head(h)[..., 0] - 1.0) * c.density_scale
         rgb = torch.sigmoid(self.rgb_head(h))
+        if c.jacobian != "samples":
+            return FieldOutputs(density, rgb, None)
         jacobian_camera = self.jacobian_head(h).unflatten(-1, (3, c.n_commands)) * c.jacobian_scale_m
         rotation = encoding.world_from_camera[:, None, :3, :3]
         return FieldOutputs(density, rgb, rotation @ jacobian_camera)
 
-    def _sample_features(self, encoding: Encoding, camera_points: Tensor) -> Tensor:
-        """The feature volume, bilinearly, at the points' projections into the input view (zeros outside it)."""
-        K = encoding.K
-        z = camera_points[..., 2].clamp(min=1e-4)
-        x = camera_points[..., 0] / z * K[:, None, 0, 0] + K[:, None, 0, 2]
-        y = camera_points[..., 1] / z * K[:, None, 1, 1] + K[:, None, 1, 2]
-        width, height = encoding.image_size
-        # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
-        grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
-        sampled = F.grid_sample(encoding.features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return sampled[..., 0].transpose(1, 2)
+
+class SurfaceJacobian(nn.Module):
+    """The surface Jacobian's MLP: its input layer's pieces (applied by the field, see
+    :meth:`NeuralJacobianField.query_jacobian`), residual hidden layers, and J's 3·n outputs."""
+
+    def __init__(self, config: FieldConfig, encoded: int):
+        super().__init__()
+        width = config.jacobian_hidden
+        self.point_input = nn.Linear(encoded, width)
+        self.feature_input = nn.Conv2d(config.feature_dim, width, 1, bias=False)  # applied at encode time
+        if config.depth_prior:
+            self.offset_input = nn.Linear(1 + 2 * config.frequencies, width)
+        self.hidden = nn.ModuleList([nn.Linear(width, width) for _ in range(config.jacobian_layers)])
+        self.output = nn.Linear(width, 3 * config.n_commands)
+
+    def forward(self, first: Tensor) -> Tensor:
+        h = F.relu(first)
+        for layer in self.hidden:
+            h = F.relu(layer(h)) + h
+        return self.output(h)
+
+
+class EncodedField:
+    """One encoded image's field, as the renderer queries it (:data:`njf_model.render.Query`)."""
+
+    def __init__(self, field: NeuralJacobianField, encoding: Encoding):
+        self.field, self.encoding = field, encoding
+
+    def __call__(self, points: Tensor) -> FieldOutputs:
+        return self.field.query(self.encoding, points)
+
+    def jacobian(self, points: Tensor) -> Tensor:
+        return self.field.query_jacobian(self.encoding, points)
+
+
+def _sample_volume(volume: Tensor, encoding: Encoding, camera_points: Tensor) -> Tensor:
+    """A feature volume of the input view, bilinearly, at the points' projections into it (zeros outside)."""
+    K = encoding.K
+    z = camera_points[..., 2].clamp(min=1e-4)
+    x = camera_points[..., 0] / z * K[:, None, 0, 0] + K[:, None, 0, 2]
+    y = camera_points[..., 1] / z * K[:, None, 1, 1] + K[:, None, 1, 2]
+    width, height = encoding.image_size
+    # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
+    grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
+    sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return sampled[..., 0].transpose(1, 2)

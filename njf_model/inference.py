@@ -75,6 +75,7 @@ class TrainedModel:
         state = torch.load(path, weights_only=False)
         config = dict(meta["field"])
         config["encoder_widths"] = tuple(config["encoder_widths"])
+        config.setdefault("jacobian", "samples")  # runs from before the surface Jacobian had only the head
         field = NeuralJacobianField(FieldConfig(**config))
         field.load_state_dict(state["model"])
         return cls(field, meta, state["step"])
@@ -112,7 +113,7 @@ class TrainedModel:
         flow_kwargs = {} if delta is None else {"delta": delta, "target_K": K, "target_world_from_camera": pose}
         for start in range(0, rows.numel(), chunk):
             part = rows[start:start + chunk]
-            rendered = render_coarse_to_fine(lambda p: self.field.query(encoding, p), origins[:, part],
+            rendered = render_coarse_to_fine(self.field.bind(encoding), origins[:, part],
                                              directions[:, part], entry[:, part], exit_[:, part], coarse=self.coarse,
                                              fine=self.fine, **flow_kwargs)
             for name in ("depth", "opacity", "rgb", "surface", "jacobian") + (("flow",) if delta is not None else ()):

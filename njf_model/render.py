@@ -9,7 +9,8 @@ are scaled so that t is the z-depth), composites density into weights, and rende
 - flow: every sample is advected by its Jacobian, x + J δu; the original and advected
   points are composited (with weights normalised by the ray's opacity, so the result is
   the expected surface point), both are projected into the target camera, and the flow is
-  the difference of the projections.
+  the difference of the projections. With the surface Jacobian (njf_model/field.py) J is
+  queried once, at the surface point, instead of at every sample.
 
 Sampling: stratified samples over [near, far]; then either samples around a known depth
 (training: we have RGB-D) or importance samples from a first coarse pass (inference).
@@ -26,6 +27,7 @@ from njf_model.cameras import project
 from njf_model.field import FieldOutputs
 from njf_model.shapes import Float, Tensor, shaped
 
+# points (B, N, 3) -> FieldOutputs; one whose outputs have no per-sample Jacobian also has .jacobian(points)
 Query = Callable[[Tensor], FieldOutputs]
 
 
@@ -97,13 +99,19 @@ def composite_weights(density: Float[Tensor, "B R S"], depths: Float[Tensor, "B 
 
 def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tensor, *,
                 delta: Tensor | None = None, target_K: Tensor | None = None,
-                target_world_from_camera: Tensor | None = None, backdrop: Tensor | None = None) -> RenderOutputs:
+                target_world_from_camera: Tensor | None = None, backdrop: Tensor | None = None,
+                anchors: Tensor | None = None) -> RenderOutputs:
     """Render rays (B, R) at the given sorted sample depths (B, R, S).
 
     With ``delta`` (B, n) and the target camera, also renders the flow the command change
     would cause in that camera. ``backdrop`` (B, R): the depth at which what a ray did not
     hit is rendered (the end of its sampled stretch), so a half-transparent ray's depth is
     not pulled towards the camera.
+
+    A query whose outputs carry no per-sample Jacobian (the surface Jacobian,
+    :mod:`njf_model.field`) is asked ``query.jacobian(points)`` once per ray, at the rendered
+    surface point, or at ``anchors`` (B, R, 3; NaN where unknown): training passes the
+    measured surface points, so the flow loss trains the Jacobian, not the geometry.
     """
     batch, rays, samples = depths.shape
     points = origins[:, :, None, :] + depths[..., None] * directions[:, :, None, :]
@@ -117,13 +125,20 @@ def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tenso
         depth = depth + (1.0 - opacity) * backdrop
     normalised = weights / opacity.clamp(min=1e-6)[..., None]
     surface = (normalised[..., None] * points).sum(-2)
-    jacobian = outputs.jacobian.reshape(batch, rays, samples, 3, -1)
-    surface_jacobian = (normalised[..., None, None] * jacobian).sum(2)
+    if outputs.jacobian is not None:
+        # Σ w (x + J δu) = x̄ + (Σ w J) δu: the composited Jacobian moves the composited point.
+        jacobian = outputs.jacobian.reshape(batch, rays, samples, 3, -1)
+        surface_jacobian = (normalised[..., None, None] * jacobian).sum(2)
+        moving = surface
+    else:
+        moving = surface.detach()
+        if anchors is not None:
+            moving = torch.where(torch.isfinite(anchors), anchors, moving)
+        surface_jacobian = query.jacobian(moving)
     flow = None
     if delta is not None:
-        motion = (jacobian @ delta[:, None, None, :, None])[..., 0]  # (B, R, S, 3)
-        moved = (normalised[..., None] * (points + motion)).sum(-2)
-        before, _ = project(surface, target_K, target_world_from_camera)
+        moved = moving + (surface_jacobian @ delta[:, None, :, None])[..., 0]
+        before, _ = project(moving, target_K, target_world_from_camera)
         after, _ = project(moved, target_K, target_world_from_camera)
         flow = after - before
     return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian)

@@ -49,9 +49,10 @@ class TrainingStep(nn.Module):
 
     def forward(self, batch: StepBatch) -> dict[str, torch.Tensor]:
         encoding = self.field.encode(batch.input_images, batch.input_K, batch.input_world_from_camera)
-        outputs = render_rays(lambda points: self.field.query(encoding, points), batch.origins, batch.directions,
-                              batch.depths, delta=batch.delta, target_K=batch.target_K,
-                              target_world_from_camera=batch.target_world_from_camera, backdrop=batch.backdrop)
+        outputs = render_rays(self.field.bind(encoding), batch.origins, batch.directions, batch.depths,
+                              delta=batch.delta, target_K=batch.target_K,
+                              target_world_from_camera=batch.target_world_from_camera, backdrop=batch.backdrop,
+                              anchors=batch.anchors)
         losses = rendering_losses(outputs, batch.targets, self.weights)
         if encoding.depth is not None:
             losses["input_depth"] = input_depth_loss(self.field.depth_estimate(encoding), batch.input_depth,
@@ -136,7 +137,7 @@ def _make_optimizer(field: NeuralJacobianField, config: TrainConfig, step: int):
     """Adam over everything, or only the Jacobian head in the second phase."""
     jacobian_phase = config.jacobian_phase_start is not None and step >= config.jacobian_phase_start
     for name, parameter in field.named_parameters():
-        parameter.requires_grad_(not jacobian_phase or name.startswith("jacobian_head"))
+        parameter.requires_grad_(not jacobian_phase or name.startswith(field.jacobian_parameter_prefix()))
     parameters = field.jacobian_parameters() if jacobian_phase else list(field.parameters())
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     for group in optimizer.param_groups:  # the schedule is a function of the step: start it there
@@ -179,6 +180,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         if path is None:
             raise NjfError(f"{run} has no checkpoint to resume from; start it without --resume")
         checkpoint = torch.load(path, weights_only=False)
+        checkpoint["config"].setdefault("model", {}).setdefault("jacobian", "samples")  # runs from before it existed
         config = from_json(checkpoint["config"])
         if checkpoint["n_commands"] != n_commands:
             raise NjfError(f"{run} was trained with {checkpoint['n_commands']} command channels, the shards of "
@@ -195,6 +197,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
     if config.model.coordinates not in ("camera", "world") or (config.model.coordinates == "world" and box is None):
         raise NjfError(f"model.coordinates={config.model.coordinates!r}: use 'camera', or 'world' with robot_box=true")
+    if config.model.jacobian not in ("surface", "samples"):
+        raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
                                near_m=near, far_m=far, **world_coordinates, **asdict(config.model))
     torch.manual_seed(config.seed)

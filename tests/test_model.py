@@ -67,6 +67,43 @@ def test_flow_renderer_gives_the_projected_motion_of_a_known_field() -> None:
     assert torch.allclose(expected_before, pixels, atol=1e-3)  # the surface point lies on its pixel's ray
 
 
+def test_surface_jacobian_is_queried_once_per_ray_at_the_surface_or_the_given_anchor() -> None:
+    K = torch.tensor([[[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]]])
+    pose = torch.eye(4)[None]
+    mixing = torch.tensor([[0.1, 0.0], [0.0, -0.2], [0.05, 0.05]])  # J depends on where the point is
+
+    class WallWithSurfaceJacobian:
+        queried: list[torch.Tensor] = []
+
+        def __call__(self, points: torch.Tensor) -> FieldOutputs:
+            slab = ((points[..., 2] - 1.0).abs() < 0.02).float()
+            return FieldOutputs(slab * 500.0, torch.full(points.shape[:-1] + (3,), 0.5), None)
+
+        def jacobian(self, points: torch.Tensor) -> torch.Tensor:
+            self.queried.append(points)
+            return points[..., :, None] * mixing  # (B, R, 3, 2)
+
+    query = WallWithSurfaceJacobian()
+    pixels = torch.tensor([[[3.0, 4.0], [15.0, 11.0], [28.0, 20.0]]])
+    origins, directions = pixel_rays(K, pose, pixels)
+    depths = stratified_depths(0.5, 1.5, (1, 3), 400, jitter=False)
+    delta = torch.tensor([[0.3, -0.2]])
+    anchors = torch.full((1, 3, 3), torch.nan)
+    anchors[0, 1] = torch.tensor([0.01, -0.02, 1.1])  # a measured surface point for the middle ray only
+    out = render_rays(query, origins, directions, depths, delta=delta, target_K=K, target_world_from_camera=pose,
+                      anchors=anchors)
+    assert len(query.queried) == 1 and query.queried[0].shape == (1, 3, 3)  # one query, one point per ray
+    moving = torch.where(torch.isfinite(anchors), anchors, out.surface)
+    assert torch.allclose(query.queried[0], moving)
+    J = moving[..., :, None] * mixing
+    assert torch.allclose(out.jacobian, J)
+    after, _ = project(moving + (J @ delta[0]), K, pose)
+    before, _ = project(moving, K, pose)
+    assert torch.allclose(out.flow, after - before, atol=1e-5)
+    assert not torch.allclose(out.flow[0, 1], (project(out.surface + (J @ delta[0]), K, pose)[0]
+                                               - project(out.surface, K, pose)[0])[0, 1], atol=1e-3)
+
+
 def test_shapes_are_checked() -> None:
     with pytest.raises(Exception, match="(?i)type-check|shape|dimension"):
         pixel_rays(torch.eye(3)[None], torch.eye(4)[None], torch.zeros(1, 5, 3))
@@ -115,6 +152,31 @@ def test_resume_refuses_other_command_count(shards: Path, trained: Path, tmp_pat
     capsys.readouterr()
     assert njf("train", shards, "--out", run, "--resume", "--quiet") == 1
     assert "trained with 6 command channels, the shards of" in capsys.readouterr().err
+
+
+def test_runs_from_before_the_surface_jacobian_load_and_resume_as_the_trunk_head(shards: Path, tmp_path: Path) -> None:
+    run = tmp_path / "head"
+    assert njf("train", shards, "--out", run, "--steps", "4", "--until", "2", *TINY, "--set", "model.jacobian=samples",
+               "--quiet") == 0
+    # What such a run looked like: no "jacobian" key in its field or its checkpoint's config.
+    meta = json.loads((run / "model.json").read_text())
+    del meta["field"]["jacobian"]
+    (run / "model.json").write_text(json.dumps(meta))
+    path = run / "checkpoints/step-000002.pt"
+    state = torch.load(path, weights_only=False)
+    del state["config"]["model"]["jacobian"]
+    torch.save(state, path)
+    model = TrainedModel.load(run)
+    assert hasattr(model.field, "jacobian_head") and not hasattr(model.field, "jacobian_network")
+    assert njf("train", shards, "--out", run, "--resume", "--quiet") == 0
+    assert json.loads((run / "config.json").read_text())["model"]["jacobian"] == "samples"
+
+
+def test_an_unknown_jacobian_form_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "model.jacobian=dense",
+               "--quiet") == 1
+    assert "model.jacobian='dense': use 'surface'" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_nan_loss_stops_with_a_clear_message(shards: Path, tmp_path: Path, capsys, monkeypatch) -> None:
