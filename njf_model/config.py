@@ -27,6 +27,7 @@ class ModelConfig:
     jacobian: str = "surface"  # the Jacobian: an MLP of its own at each ray's surface point, or "samples": a head on
     # the trunk at every sample, composited (the paper's form; njf_model/field.py)
     jacobian_layers: int = 3  # hidden layers of the surface Jacobian's MLP
+    feature_skip: bool = False  # feed the image features in again halfway up the trunk, as pixelNeRF does
     depth_prior: bool = True  # the encoder estimates per-pixel depth and the MLP sees offsets from it
     coordinates: str = "world"  # points encoded in the robot box's world frame, or "camera" (the input camera's)
 

@@ -60,6 +60,7 @@ class FieldConfig:
     depth_offset_scale_m: float = 0.05  # unit of a point's offset from that estimate, before encoding
     jacobian: str = _ARCHITECTURE.jacobian  # "surface": own MLP at each ray's surface point; "samples": trunk head
     jacobian_layers: int = _ARCHITECTURE.jacobian_layers  # hidden layers of the surface Jacobian's MLP
+    feature_skip: bool = _ARCHITECTURE.feature_skip  # feed the image features in again halfway up the trunk
 
 
 @dataclass
@@ -105,7 +106,8 @@ class NeuralJacobianField(nn.Module):
         # once per sample point: the same function, a fraction of the cost.
         self.point_input = nn.Linear(encoded, config.width)
         self.feature_input = nn.Conv2d(config.feature_dim, config.width, 1, bias=False)
-        self.feature_skip = nn.Conv2d(config.feature_dim, config.width, 1, bias=False)
+        if config.feature_skip:
+            self.feature_skip = nn.Conv2d(config.feature_dim, config.width, 1, bias=False)
         self.trunk = nn.ModuleList([nn.Linear(config.width, config.width) for _ in range(config.layers - 1)])
         self.density_head = nn.Linear(config.width, 1)
         self.rgb_head = nn.Linear(config.width, 3)
@@ -137,7 +139,9 @@ class NeuralJacobianField(nn.Module):
     def encode(self, images: UInt8[Tensor, "B H W 3"], K: Float[Tensor, "B 3 3"],
                world_from_camera: Float[Tensor, "B 4 4"]) -> Encoding:
         features = self.encoder(images)
-        volume = torch.cat([self.feature_input(features), self.feature_skip(features)], dim=1)
+        volume = self.feature_input(features)
+        if self.config.feature_skip:
+            volume = torch.cat([volume, self.feature_skip(features)], dim=1)
         depth = None
         if self.config.depth_prior:
             c = self.config
@@ -205,7 +209,8 @@ class NeuralJacobianField(nn.Module):
         c = self.config
         camera_points = to_camera(points, encoding.world_from_camera)
         sampled = _sample_volume(encoding.features, encoding, camera_points)
-        from_features, skip = sampled[..., :c.width], sampled[..., c.width:2 * c.width]
+        from_features = sampled[..., :c.width]
+        skip = sampled[..., c.width:2 * c.width] if c.feature_skip else None
         first = self.point_input(positional_encoding(self._centred(points, camera_points), c.frequencies))
         first = first + from_features
         if c.depth_prior:
@@ -213,7 +218,7 @@ class NeuralJacobianField(nn.Module):
         h = F.relu(first)
         skip_at = len(self.trunk) // 2
         for i, layer in enumerate(self.trunk):
-            if i == skip_at:
+            if i == skip_at and skip is not None:
                 h = h + skip
             h = F.relu(layer(h)) + h  # residual: trains faster from scratch
         density = F.softplus(self.density_head(h)[..., 0] - 1.0) * c.density_scale

@@ -76,6 +76,7 @@ class TrainedModel:
         config = dict(meta["field"])
         config["encoder_widths"] = tuple(config["encoder_widths"])
         config.setdefault("jacobian", "samples")  # runs from before the surface Jacobian had only the head
+        config.setdefault("feature_skip", True)  # and all fed the features in again halfway
         field = NeuralJacobianField(FieldConfig(**config))
         field.load_state_dict(state["model"])
         return cls(field, meta, state["step"])

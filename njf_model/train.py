@@ -180,7 +180,9 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         if path is None:
             raise NjfError(f"{run} has no checkpoint to resume from; start it without --resume")
         checkpoint = torch.load(path, weights_only=False)
-        checkpoint["config"].setdefault("model", {}).setdefault("jacobian", "samples")  # runs from before it existed
+        model_config = checkpoint["config"].setdefault("model", {})
+        model_config.setdefault("jacobian", "samples")  # runs from before these settings existed
+        model_config.setdefault("feature_skip", True)
         config = from_json(checkpoint["config"])
         if checkpoint["n_commands"] != n_commands:
             raise NjfError(f"{run} was trained with {checkpoint['n_commands']} command channels, the shards of "

@@ -157,19 +157,21 @@ def test_resume_refuses_other_command_count(shards: Path, trained: Path, tmp_pat
 def test_runs_from_before_the_surface_jacobian_load_and_resume_as_the_trunk_head(shards: Path, tmp_path: Path) -> None:
     run = tmp_path / "head"
     assert njf("train", shards, "--out", run, "--steps", "4", "--until", "2", *TINY, "--set", "model.jacobian=samples",
-               "--quiet") == 0
-    # What such a run looked like: no "jacobian" key in its field or its checkpoint's config.
+               "--set", "model.feature_skip=true", "--quiet") == 0
+    # What such a run looked like: no "jacobian" or "feature_skip" key in its field or its checkpoint's config.
     meta = json.loads((run / "model.json").read_text())
-    del meta["field"]["jacobian"]
+    del meta["field"]["jacobian"], meta["field"]["feature_skip"]
     (run / "model.json").write_text(json.dumps(meta))
     path = run / "checkpoints/step-000002.pt"
     state = torch.load(path, weights_only=False)
-    del state["config"]["model"]["jacobian"]
+    del state["config"]["model"]["jacobian"], state["config"]["model"]["feature_skip"]
     torch.save(state, path)
     model = TrainedModel.load(run)
     assert hasattr(model.field, "jacobian_head") and not hasattr(model.field, "jacobian_network")
+    assert hasattr(model.field, "feature_skip")
     assert njf("train", shards, "--out", run, "--resume", "--quiet") == 0
-    assert json.loads((run / "config.json").read_text())["model"]["jacobian"] == "samples"
+    resumed = json.loads((run / "config.json").read_text())["model"]
+    assert resumed["jacobian"] == "samples" and resumed["feature_skip"] is True
 
 
 def test_an_unknown_jacobian_form_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
