@@ -352,7 +352,7 @@ def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
         encoding = model.encode(image, K, world_from_camera)
         surface, *_ = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
                                         reference.tracks[:, k], model.near, model.far,
-                                        coarse=model.coarse, fine=model.fine)
+                                        coarse=model.coarse, fine=model.fine, box=model.box)
         points[:, k] = surface.numpy()
     reference.world_points = points
 
