@@ -1,8 +1,8 @@
 """Closed-loop rate: one control step's latency at 128x96 with 200 tracked points.
 
 Times what the loop does per step (njf_model.closed_loop / control): locating the tracked points
-in the live frame (forward and backward DIS flow at ``--track-scale`` times the model's
-resolution), encoding the frame, rendering the points' surface Jacobians (depth-guided after the
+in the live frame (pyramidal Lucas-Kanade forward and back, as ``closed_loop.locate`` does, at
+``--track-scale`` times the model's resolution), encoding the frame, rendering the points' surface Jacobians (depth-guided after the
 first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
 stand in for the camera and the robot, are not timed. With ``--run`` a trained run is timed;
 otherwise a field of the default configuration with untrained weights (the same cost).
@@ -29,8 +29,7 @@ import torch  # noqa: E402
 
 from bench_inference import default_model  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_data.motion.flow import dis_estimator  # noqa: E402
-from njf_data.motion.tracking import track_points  # noqa: E402
+from njf_model.closed_loop import Reference, Views, locate  # noqa: E402
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -52,20 +51,19 @@ def main() -> None:
     pose = np.eye(4)
     pose[2, 3] = -(model.near + model.far) / 2
     controller = JacobianController(model, K, pose, ControlParams())
-    flow = dis_estimator()
+    views = Views((width, height), (tw, th))
     frame = rng.integers(0, 256, (th, tw, 3), dtype=np.uint8)
-    reference = np.roll(frame, 2, axis=1)
     points = rng.uniform([0, 0], [width - 1, height - 1], (args.points, 2))
+    # A one-frame reference: the live frame is it shifted by 2 pixels, so every point has a true match.
+    reference = Reference(gray=np.roll(frame, -2, axis=1)[None, ..., 0], images=np.zeros((1, height, width, 3)),
+                          tracks=points[:, None, :], markers=np.zeros((1, 0, 3)), joints=np.zeros((1, 0)),
+                          commands=np.zeros((1, 0)))
     u = np.zeros(len(model.command_names))
     times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
     for step in range(args.steps + 1):
         image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
         start = time.perf_counter()
-        gray, gray_ref = frame[..., 0], reference[..., 0]
-        zeros = np.zeros(args.points, np.int32)
-        queries = (points * args.track_scale).astype(np.float32)
-        forward = track_points(np.stack([gray_ref, gray]), flow(reference, frame)[None], zeros, queries)
-        track_points(np.stack([gray, gray_ref]), flow(frame, reference)[None], zeros, forward.positions[:, 1])
+        locate(reference, 0, frame[..., 0], views)
         t_track = time.perf_counter() - start
         out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u)
         if step == 0:
