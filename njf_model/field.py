@@ -37,6 +37,10 @@ from njf_model.shapes import Float, Tensor, UInt8, shaped
 
 _ARCHITECTURE = ModelConfig()  # the architecture's defaults live in one place: njf_model/config.py
 
+JACOBIAN_FORMS = ("surface", "samples")
+# What a run saved before a setting existed was trained with: its model settings lack these keys.
+BEFORE_SETTINGS_EXISTED = {"jacobian": "samples", "feature_skip": True}
+
 
 @dataclass
 class FieldConfig:
@@ -119,7 +123,7 @@ class NeuralJacobianField(nn.Module):
         if config.depth_prior:
             self.depth_head = nn.Conv2d(config.feature_dim, 1, 1)
             self.offset_input = nn.Linear(1 + 2 * config.frequencies, config.width)
-        if config.jacobian not in ("surface", "samples"):
+        if config.jacobian not in JACOBIAN_FORMS:
             raise ValueError(f"model.jacobian must be 'surface' or 'samples', not {config.jacobian!r}")
         if config.jacobian == "samples":
             self.jacobian_head = nn.Sequential(nn.Linear(config.width, config.jacobian_hidden), nn.ReLU(inplace=True),

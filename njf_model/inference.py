@@ -22,7 +22,7 @@ import torch
 from njf_data.errors import NjfError
 from njf_model.bounds import ray_bounds
 from njf_model.cameras import pixel_rays, to_camera
-from njf_model.field import Encoding, FieldConfig, FieldOutputs, NeuralJacobianField
+from njf_model.field import BEFORE_SETTINGS_EXISTED, Encoding, FieldConfig, FieldOutputs, NeuralJacobianField
 from njf_model.render import render_coarse_to_fine
 from njf_model.train import latest_checkpoint
 
@@ -75,9 +75,7 @@ class TrainedModel:
         state = torch.load(path, weights_only=False)
         config = dict(meta["field"])
         config["encoder_widths"] = tuple(config["encoder_widths"])
-        config.setdefault("jacobian", "samples")  # runs from before the surface Jacobian had only the head
-        config.setdefault("feature_skip", True)  # and all fed the features in again halfway
-        field = NeuralJacobianField(FieldConfig(**config))
+        field = NeuralJacobianField(FieldConfig(**{**BEFORE_SETTINGS_EXISTED, **config}))
         field.load_state_dict(state["model"])
         return cls(field, meta, state["step"])
 

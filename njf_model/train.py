@@ -35,7 +35,7 @@ from njf_data.stages import dataset_status
 from njf_model.batch import StepBatch, collate, make_batch
 from njf_model.bounds import robot_box_from_shards
 from njf_model.config import TrainConfig, from_json, to_json
-from njf_model.field import FieldConfig, NeuralJacobianField
+from njf_model.field import BEFORE_SETTINGS_EXISTED, JACOBIAN_FORMS, FieldConfig, NeuralJacobianField
 from njf_model.losses import LossWeights, input_depth_loss, rendering_losses
 from njf_model.render import render_rays
 
@@ -180,9 +180,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         if path is None:
             raise NjfError(f"{run} has no checkpoint to resume from; start it without --resume")
         checkpoint = torch.load(path, weights_only=False)
-        model_config = checkpoint["config"].setdefault("model", {})
-        model_config.setdefault("jacobian", "samples")  # runs from before these settings existed
-        model_config.setdefault("feature_skip", True)
+        checkpoint["config"]["model"] = {**BEFORE_SETTINGS_EXISTED, **checkpoint["config"].get("model", {})}
         config = from_json(checkpoint["config"])
         if checkpoint["n_commands"] != n_commands:
             raise NjfError(f"{run} was trained with {checkpoint['n_commands']} command channels, the shards of "
@@ -199,7 +197,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
     if config.model.coordinates not in ("camera", "world") or (config.model.coordinates == "world" and box is None):
         raise NjfError(f"model.coordinates={config.model.coordinates!r}: use 'camera', or 'world' with robot_box=true")
-    if config.model.jacobian not in ("surface", "samples"):
+    if config.model.jacobian not in JACOBIAN_FORMS:
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
                                near_m=near, far_m=far, **world_coordinates, **asdict(config.model))
