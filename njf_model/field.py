@@ -170,13 +170,8 @@ class NeuralJacobianField(nn.Module):
 
     def jacobian_parameters(self) -> list[nn.Parameter]:
         """What the optional second phase trains: the Jacobian's own parameters."""
-        return list(self._jacobian_module().parameters())
-
-    def jacobian_parameter_prefix(self) -> str:
-        return "jacobian_head." if self.config.jacobian == "samples" else "jacobian_network."
-
-    def _jacobian_module(self) -> nn.Module:
-        return self.jacobian_head if self.config.jacobian == "samples" else self.jacobian_network
+        module = self.jacobian_head if self.config.jacobian == "samples" else self.jacobian_network
+        return list(module.parameters())
 
     def _centred(self, points: Tensor, camera_points: Tensor) -> Tensor:
         """Points in the frame the MLPs see: the robot box's world frame or the input camera's, about [-1, 1]."""

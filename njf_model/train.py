@@ -136,9 +136,10 @@ def _learning_rate_factor(config: TrainConfig):
 def _make_optimizer(field: NeuralJacobianField, config: TrainConfig, step: int):
     """Adam over everything, or only the Jacobian head in the second phase."""
     jacobian_phase = config.jacobian_phase_start is not None and step >= config.jacobian_phase_start
-    for name, parameter in field.named_parameters():
-        parameter.requires_grad_(not jacobian_phase or name.startswith(field.jacobian_parameter_prefix()))
     parameters = field.jacobian_parameters() if jacobian_phase else list(field.parameters())
+    trained = set(parameters)
+    for parameter in field.parameters():
+        parameter.requires_grad_(parameter in trained)
     optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
     for group in optimizer.param_groups:  # the schedule is a function of the step: start it there
         group["initial_lr"] = config.learning_rate

@@ -104,6 +104,20 @@ def test_surface_jacobian_is_queried_once_per_ray_at_the_surface_or_the_given_an
                                                - project(out.surface, K, pose)[0])[0, 1], atol=1e-3)
 
 
+@pytest.mark.parametrize("form, module", [("surface", "jacobian_network"), ("samples", "jacobian_head")])
+def test_the_jacobian_phase_trains_only_the_jacobian(form: str, module: str) -> None:
+    from njf_model.config import TrainConfig
+    from njf_model.field import FieldConfig, NeuralJacobianField
+    from njf_model.train import _make_optimizer
+
+    field = NeuralJacobianField(FieldConfig(n_commands=2, jacobian=form))
+    config = TrainConfig(jacobian_phase_start=10)
+    _make_optimizer(field, config, step=10)
+    assert {name.split(".")[0] for name, p in field.named_parameters() if p.requires_grad} == {module}
+    _make_optimizer(field, config, step=9)
+    assert all(p.requires_grad for p in field.parameters())
+
+
 def test_shapes_are_checked() -> None:
     with pytest.raises(Exception, match="(?i)type-check|shape|dimension"):
         pixel_rays(torch.eye(3)[None], torch.eye(4)[None], torch.zeros(1, 5, 3))
