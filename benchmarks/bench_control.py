@@ -1,9 +1,9 @@
 """Closed-loop rate: one control step's latency at 128x96 with 200 tracked points.
 
 Times what the loop does per step (njf_model.closed_loop / control): locating the tracked points
-in the live frame (pyramidal Lucas-Kanade forward and back, as ``closed_loop.locate`` does, at
-``--track-scale`` times the model's resolution), encoding the frame, rendering the points' surface Jacobians (depth-guided after the
-first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
+in the live frame (``closed_loop.locate``: pyramidal Lucas-Kanade forward and back, at
+``--track-scale`` times the model's resolution), encoding the frame, rendering the points'
+surface Jacobians (depth-guided after the first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
 stand in for the camera and the robot, are not timed. With ``--run`` a trained run is timed;
 otherwise a field of the default configuration with untrained weights (the same cost).
 
