@@ -10,6 +10,7 @@ times denser where the surface is; a ray that misses the box sees nothing.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 
@@ -19,12 +20,36 @@ from njf_data.shards.loader import to_tensors
 from njf_model.shapes import Float, Tensor, shaped
 
 
+def _seen_as_robot(points: np.ndarray, masks: np.ndarray, K: np.ndarray, pose: np.ndarray, source: int) -> np.ndarray:
+    """Per world point (N, 3) lifted from camera ``source``: the share of the other cameras it projects
+    into whose robot mask (dilated by a pixel, for resampling and calibration error) covers it; 0 where
+    no other camera sees it."""
+    height, width = masks.shape[1:]
+    votes, seen = np.zeros(len(points)), np.zeros(len(points))
+    for c in range(masks.shape[0]):
+        if c == source:
+            continue
+        dilated = cv2.dilate(masks[c].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        camera = (points - pose[c, :3, 3]) @ pose[c, :3, :3]
+        z = camera[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            col = np.round(camera[:, 0] / z * K[c, 0, 0] + K[c, 0, 2])
+            row = np.round(camera[:, 1] / z * K[c, 1, 1] + K[c, 1, 2])
+        inside = (z > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        seen += inside
+        votes[inside] += dilated[row[inside].astype(int), col[inside].astype(int)]
+    return votes / np.maximum(seen, 1)
+
+
 def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, points_per_image: int = 2000,
-              seed: int = 0) -> tuple[list[float], list[float]]:
+              agreement: float = 0.8, seed: int = 0) -> tuple[list[float], list[float]]:
     """(low, high) world corners of the box holding the robot pixels of ``samples`` (loader dicts).
 
-    Masks carry a few wrong pixels (often background at silhouettes, metres away); the
-    ``quantile`` of the lifted points on either side of each axis ignores them.
+    Masks carry wrong pixels, and a robot pixel at a silhouette often has the depth of what lies
+    behind it: lifted, such a pixel lands metres away, where the other cameras see no robot. So a
+    lifted point counts only if at least ``agreement`` of the other cameras that see it see robot
+    there (the visual hull; with one camera every point counts), and the ``quantile`` of the kept points on either side of each axis ignores
+    the few wrong ones left.
     """
     rng = np.random.default_rng(seed)
     lifted = []
@@ -38,7 +63,10 @@ def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, point
                 ys, xs = ys[keep], xs[keep]
             z = depth[c][ys, xs].astype(np.float64)
             camera = np.stack([(xs - K[c, 0, 2]) / K[c, 0, 0] * z, (ys - K[c, 1, 2]) / K[c, 1, 1] * z, z], -1)
-            lifted.append(camera @ pose[c, :3, :3].T + pose[c, :3, 3])
+            points = camera @ pose[c, :3, :3].T + pose[c, :3, 3]
+            if depth.shape[0] > 1:
+                points = points[_seen_as_robot(points, mask, K, pose, c) >= agreement]
+            lifted.append(points)
     points = np.concatenate(lifted) if lifted else np.zeros((0, 3))
     if len(points) < 10:
         raise NjfError("the shards' robot masks hold too few pixels with valid depth to bound the robot; "
