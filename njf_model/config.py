@@ -30,6 +30,7 @@ class ModelConfig:
     feature_skip: bool = False  # feed the image features in again halfway up the trunk, as pixelNeRF does
     depth_prior: bool = True  # the encoder estimates per-pixel depth and the MLP sees offsets from it
     coordinates: str = "world"  # points encoded in the robot box's world frame, or "camera" (the input camera's)
+    input_crop: bool = True  # the encoder sees the input image cropped to the robot box's projection (njf_model/crop.py)
 
 
 @dataclass

@@ -31,6 +31,7 @@ from torch import nn
 
 from njf_model.cameras import to_camera
 from njf_model.config import ModelConfig
+from njf_model.crop import crop_to_box, resample
 from njf_model.encoder import ImageEncoder
 from njf_model.shapes import Float, Tensor, UInt8, shaped
 
@@ -39,7 +40,7 @@ _ARCHITECTURE = ModelConfig()  # the architecture's defaults live in one place: 
 
 JACOBIAN_FORMS = ("surface", "samples")
 # What a run saved before a setting existed was trained with: its model settings lack these keys.
-BEFORE_SETTINGS_EXISTED = {"jacobian": "samples", "feature_skip": True}
+BEFORE_SETTINGS_EXISTED = {"jacobian": "samples", "feature_skip": True, "input_crop": False}
 
 
 @dataclass
@@ -65,6 +66,9 @@ class FieldConfig:
     jacobian: str = _ARCHITECTURE.jacobian  # "surface": own MLP at each ray's surface point; "samples": trunk head
     jacobian_layers: int = _ARCHITECTURE.jacobian_layers  # hidden layers of the surface Jacobian's MLP
     feature_skip: bool = _ARCHITECTURE.feature_skip  # feed the image features in again halfway up the trunk
+    input_crop: bool = _ARCHITECTURE.input_crop  # encode the input image cropped to the robot box's projection
+    box_low_m: tuple[float, float, float] | None = None  # the robot box (world) the crop frames
+    box_high_m: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -76,9 +80,10 @@ class Encoding:
     features: Float[Tensor, "B F h w"]
     depth: Float[Tensor, "B 1 h w"] | None  # the volume's last channel: the per-pixel depth estimate (m)
     jacobian_features: Float[Tensor, "B G h w"] | None  # the surface Jacobian's own projection of the features
-    K: Float[Tensor, "B 3 3"]
+    K: Float[Tensor, "B 3 3"]  # of the encoded image: the crop's when the input was cropped
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
+    crop_grid: Tensor | None = None  # (B, H, W, 2) where the crop's pixels lie in the input image; None: not cropped
 
 
 @dataclass
@@ -142,6 +147,10 @@ class NeuralJacobianField(nn.Module):
     @shaped
     def encode(self, images: UInt8[Tensor, "B H W 3"], K: Float[Tensor, "B 3 3"],
                world_from_camera: Float[Tensor, "B 4 4"]) -> Encoding:
+        crop_grid = None
+        if self.config.input_crop and self.config.box_low_m is not None:
+            images, K, crop_grid = crop_to_box(images, K, world_from_camera, torch.tensor(self.config.box_low_m),
+                                               torch.tensor(self.config.box_high_m))
         features = self.encoder(images)
         volume = self.feature_input(features)
         if self.config.feature_skip:
@@ -156,7 +165,8 @@ class NeuralJacobianField(nn.Module):
             jacobian_features = self.jacobian_network.feature_input(features)
             if depth is not None:  # one lookup serves the Jacobian's features and the depth estimate
                 jacobian_features = torch.cat([jacobian_features, depth], 1)
-        return Encoding(volume, depth, jacobian_features, K, world_from_camera, (images.shape[2], images.shape[1]))
+        return Encoding(volume, depth, jacobian_features, K, world_from_camera, (images.shape[2], images.shape[1]),
+                        crop_grid)
 
     def bind(self, encoding: Encoding) -> "EncodedField":
         """The field of one encoded image, as the renderer's query: ``query(points)``, ``query.jacobian(points)``."""
@@ -167,6 +177,12 @@ class NeuralJacobianField(nn.Module):
         """The encoder's depth estimate at every pixel of the input image (m)."""
         width, height = encoding.image_size
         return F.interpolate(encoding.depth, size=(height, width), mode="bilinear", align_corners=False)[:, 0]
+
+    @staticmethod
+    def as_encoded(encoding: Encoding, maps: Tensor) -> Tensor:
+        """Per-pixel maps (B, H, W) of the input image (its measured depth, its robot mask) as the
+        encoder saw them: through the crop, nearest pixel, zero outside the image."""
+        return maps if encoding.crop_grid is None else resample(maps, encoding.crop_grid, "nearest").to(maps.dtype)
 
     def jacobian_parameters(self) -> list[nn.Parameter]:
         """What the optional second phase trains: the Jacobian's own parameters."""

@@ -55,8 +55,10 @@ class TrainingStep(nn.Module):
                               anchors=batch.anchors)
         losses = rendering_losses(outputs, batch.targets, self.weights)
         if encoding.depth is not None:
-            losses["input_depth"] = input_depth_loss(self.field.depth_estimate(encoding), batch.input_depth,
-                                                     batch.input_mask, self.field.config.far_m)
+            seen = self.field.as_encoded
+            losses["input_depth"] = input_depth_loss(self.field.depth_estimate(encoding),
+                                                     seen(encoding, batch.input_depth),
+                                                     seen(encoding, batch.input_mask), self.field.config.far_m)
             losses["total"] = losses["total"] + self.weights.input_depth * losses["input_depth"]
         return losses
 
@@ -198,6 +200,11 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
     if config.model.coordinates not in ("camera", "world") or (config.model.coordinates == "world" and box is None):
         raise NjfError(f"model.coordinates={config.model.coordinates!r}: use 'camera', or 'world' with robot_box=true")
+    if config.model.input_crop and box is None:
+        raise NjfError("model.input_crop=true crops the input view to the robot box: keep robot_box=true, "
+                       "or give --set model.input_crop=false")
+    if box is not None:
+        world_coordinates.update(box_low_m=tuple(box[0]), box_high_m=tuple(box[1]))
     if config.model.jacobian not in JACOBIAN_FORMS:
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
