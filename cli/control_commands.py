@@ -25,6 +25,9 @@ def control_options(func):
         click.option("--targets", type=click.Choice(["2d", "3d"]), help="Image or world targets [default: the task's]."),
         click.option("--max-steps", type=click.IntRange(min=1), help="Step limit [default: the task's]."),
         click.option("--damping", type=click.FloatRange(min=0), default=0.02, help="Damping relative to JᵀJ."),
+        click.option("--fixed-damping", is_flag=True,
+                     help="Keep the damping fixed instead of growing it after steps that fall short of the "
+                          "error reduction they predicted (the NJF controller's trust region)."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
         click.option("--out", type=click.Path(path_type=Path, file_okay=False),
@@ -37,8 +40,8 @@ def control_options(func):
     return func
 
 
-def _run(run, task, camera, dataset, method, targets, max_steps, damping, max_step, out, quiet, as_json,
-         scenarios, controllers):
+def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, max_step, out, quiet,
+         as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -47,7 +50,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, max_st
             click.echo(f"{scenario} {name}: {summary['steps']} steps, final marker error "
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
-    params = ControlParams(method=method, damping=damping, max_step=max_step)
+    params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress)

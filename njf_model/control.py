@@ -13,7 +13,13 @@ Each step:
    optimiser (:func:`solve_gradient`).
 
 λ is ``damping`` times the mean diagonal of the normal matrix, so it has no units and means the
-same for pixels and metres. Rendering: the first step samples every ray coarse-to-fine over
+same for pixels and metres. With ``adaptive_damping`` the controller also judges each step as a
+trust region does (Levenberg-Marquardt): while the targets stay the same, the error reduction a
+step achieved is compared with the reduction its Jacobians predicted, and λ grows (x4) after a
+step that achieved less than a quarter of it, shrinks (/2, down to ``damping``) after one that
+achieved more than three quarters, and starts again from ``damping`` at each new reference step.
+Where the learnt Jacobian is wrong (a joint the camera barely sees), steps along it stop paying
+off and get damped, instead of walking that joint away while the loop waits at a step. Rendering: the first step samples every ray coarse-to-fine over
 [near, far]; later steps sample only ``guided_samples`` depths within ``guide_width_m`` of the
 depth the same point had at the previous step (tracked points stay on the surface), which is
 what makes the loop fast. The renderer takes any ``query(points) -> FieldOutputs`` function, so a
@@ -23,7 +29,7 @@ hand-built field can stand in for a trained one (tests).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -48,6 +54,8 @@ class ControlParams:
     min_opacity: float = 0.5       # a ray rendering less than this hits nothing: its point is ignored
     # ... and in the depth window of a guided ray, which holds only part of a soft surface's opacity
     min_guided_opacity: float = 0.2
+    adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
+    max_damping_scale: float = 64.0  # ... up to this times ``damping``
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -210,9 +218,35 @@ class JacobianController:
         self._K_t = torch.as_tensor(self.K, dtype=torch.float32)
         self._pose_t = torch.as_tensor(self.pose, dtype=torch.float32)
         self.depth_guess: np.ndarray | None = None
+        self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
+        self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
 
     def reset(self) -> None:
         self.depth_guess = None
+        self.damping_scale, self._last_step = 1.0, None
+
+    def _judge_last_step(self, targets: np.ndarray, used: np.ndarray, error: np.ndarray) -> None:
+        """Trust-region bookkeeping: how much of its predicted error reduction the last step achieved."""
+        last, self._last_step = self._last_step, None
+        if last is None or not self.params.adaptive_damping:
+            return
+        last_targets, last_used, last_error, predicted = last
+        if last_targets.shape != targets.shape or not np.array_equal(last_targets, targets):
+            self.damping_scale = 1.0  # a new reference step: a new local problem, errors not comparable
+            return
+        both = last_used & used
+        if not both.any():
+            return
+        before = float(np.mean(np.sum(last_error[both] ** 2, -1)))
+        expected = before - float(np.mean(np.sum(predicted[both] ** 2, -1)))
+        achieved = before - float(np.mean(np.sum(error[both] ** 2, -1)))
+        if expected <= 1e-12 * max(before, 1e-12):
+            return
+        ratio = achieved / expected
+        if ratio < 0.25:
+            self.damping_scale = min(self.damping_scale * 4.0, self.params.max_damping_scale)
+        elif ratio > 0.75:
+            self.damping_scale = max(self.damping_scale / 2.0, 1.0)
 
     def step(self, image: np.ndarray, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
              u: np.ndarray) -> StepResult:
@@ -238,6 +272,11 @@ class JacobianController:
         timings["render"] = time.perf_counter() - start
         start = time.perf_counter()
         used = np.asarray(visible, bool) & hit & np.isfinite(error).all(-1)
-        du = solve(J[used], error[used], u, p) if used.any() else np.zeros(len(u))
+        self._judge_last_step(np.asarray(targets, np.float64), used, error)
+        damped = replace(p, damping=p.damping * self.damping_scale)
+        du = solve(J[used], error[used], u, damped) if used.any() else np.zeros(len(u))
+        if used.any():
+            predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)
+            self._last_step = (np.array(targets, np.float64), used, np.where(used[:, None], error, 0.0), predicted)
         timings["solve"] = time.perf_counter() - start
         return StepResult(du, used, error, surface.numpy(), timings)

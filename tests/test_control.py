@@ -12,7 +12,8 @@ import torch
 from conftest import njf, tiny_finger_shards
 from njf_model.broyden import BroydenController
 from njf_model.cameras import project
-from njf_model.control import ControlParams, box_qp, projection_jacobians, solve, surface_jacobians
+from njf_model.control import (ControlParams, JacobianController, box_qp, projection_jacobians, solve,
+                               surface_jacobians)
 from njf_model.field import FieldOutputs
 
 TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_samples=10", "--set",
@@ -81,6 +82,30 @@ def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
         other = rng.uniform(low, high)
         assert objective(du) <= objective(other) + 1e-9
     assert np.allclose(box_qp(np.eye(2), np.array([5.0, -0.2]), -np.ones(2), np.ones(2)), [1.0, -0.2])
+
+
+def test_the_damping_grows_after_steps_that_fall_short_of_their_prediction_and_shrinks_after_good_ones() -> None:
+    controller = JacobianController(None, K.numpy(), POSE.numpy(), ControlParams(max_damping_scale=16.0))
+    targets, used = np.zeros((4, 2)), np.array([True, True, True, False])
+    error = np.full((4, 2), 2.0)
+
+    def last_step_predicting(residual: float) -> None:
+        controller._last_step = (targets.copy(), used, error.copy(), np.full((4, 2), residual))
+
+    for expected in (4.0, 16.0, 16.0):  # predicted to reach the target, the step achieved nothing
+        last_step_predicting(0.0)
+        controller._judge_last_step(targets, used, error)
+        assert controller.damping_scale == expected
+    last_step_predicting(0.0)
+    controller._judge_last_step(targets, used, np.full((4, 2), 0.1))  # it did what it predicted
+    assert controller.damping_scale == 8.0
+    last_step_predicting(0.0)
+    controller._judge_last_step(targets + 1.0, used, error)  # a new reference step: a new problem
+    assert controller.damping_scale == 1.0
+    fixed = JacobianController(None, K.numpy(), POSE.numpy(), ControlParams(adaptive_damping=False))
+    fixed._last_step = (targets.copy(), used, error.copy(), np.zeros((4, 2)))
+    fixed._judge_last_step(targets, used, error)
+    assert fixed.damping_scale == 1.0
 
 
 def test_broyden_learns_a_linear_plant() -> None:
