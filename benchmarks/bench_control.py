@@ -43,7 +43,7 @@ def main() -> None:
     parser.add_argument("--track-scale", type=float, default=2.5)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96)
+    model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96, box_centre_m=(0.0, 0.0, 0.0))
     width, height = model.resolution
     tw, th = int(width * args.track_scale), int(height * args.track_scale)
     rng = np.random.default_rng(0)
@@ -51,7 +51,7 @@ def main() -> None:
     pose = np.eye(4)
     pose[2, 3] = -(model.near + model.far) / 2
     controller = JacobianController(model, K, pose, ControlParams())
-    views = Views((width, height), (tw, th))
+    views = Views((width, height), (tw, th), model.input_resolution)
     frame = rng.integers(0, 256, (th, tw, 3), dtype=np.uint8)
     points = rng.uniform([0, 0], [width - 1, height - 1], (args.points, 2))
     # A one-frame reference: the live frame is it shifted by 2 pixels, so every point has a true match.
@@ -61,7 +61,7 @@ def main() -> None:
     u = np.zeros(len(model.command_names))
     times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
     for step in range(args.steps + 1):
-        image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+        image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
         start = time.perf_counter()
         locate(reference, 0, frame[..., 0], views)
         t_track = time.perf_counter() - start

@@ -31,14 +31,19 @@ from njf_model.field import FieldConfig, NeuralJacobianField  # noqa: E402
 from njf_model.inference import TrainedModel, image_pixels  # noqa: E402
 
 
-def default_model(commands: int, width: int, height: int) -> TrainedModel:
+def default_model(commands: int, width: int, height: int, box_centre_m=(0.0, 0.0, 0.6)) -> TrainedModel:
+    """The default configuration, untrained, with a 30 cm robot box at ``box_centre_m`` (world) that the
+    input crop frames, and input views at twice the resolution, as `njf shard` keeps them."""
     config = TrainConfig()
     torch.manual_seed(0)
+    low, high = np.subtract(box_centre_m, 0.15).tolist(), np.add(box_centre_m, 0.15).tolist()
     field = NeuralJacobianField(FieldConfig(n_commands=commands, scene_depth_m=0.6, scene_scale_m=0.3,
-                                            **asdict(config.model)))
+                                            box_low_m=tuple(low), box_high_m=tuple(high),
+                                            input_size=(width, height), **asdict(config.model)))
     meta = {"near_m": 0.3, "far_m": 0.9, "inference_coarse_samples": config.inference_coarse_samples,
             "inference_fine_samples": config.inference_fine_samples,
-            "command_names": [f"u{k}" for k in range(commands)], "resolution": [width, height]}
+            "command_names": [f"u{k}" for k in range(commands)], "resolution": [width, height],
+            "robot_box": {"low": low, "high": high}, "input_resolution": [2 * width, 2 * height]}
     return TrainedModel(field, meta, 0)
 
 
@@ -66,7 +71,7 @@ def main() -> None:
     model = TrainedModel.load(args.run) if args.run else default_model(args.commands, width, height)
     width, height = model.resolution
     rng = np.random.default_rng(0)
-    image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
     f = 1.2 * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
     pose = np.eye(4)
@@ -76,7 +81,8 @@ def main() -> None:
     result = {
         "benchmark": "inference", "machine": machine(), "threads": torch.get_num_threads(),
         "model": str(args.run) if args.run else "default config, untrained weights",
-        "resolution": [width, height], "rays_per_image": width * height,
+        "resolution": [width, height], "input_resolution": list(model.input_resolution),
+        "rays_per_image": width * height,
         "samples_per_ray": model.coarse + model.fine, "commands": len(model.command_names),
         "encode_ms": timed(lambda: model.encode(image, K, pose), args.repeats),
         "render_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels), args.repeats),

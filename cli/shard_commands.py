@@ -28,6 +28,9 @@ def _resolution(ctx: click.Context, param: click.Parameter, value: str) -> list[
 @dataset_argument
 @click.option("--resolution", default="128x96", callback=_resolution,
               help="Training resolution WIDTHxHEIGHT (same aspect ratio as the capture).")
+@click.option("--input-scale", type=click.FloatRange(1), default=1.0, show_default=True,
+              help="Also keep every view at this times the resolution (at most the capture's), for the encoder's "
+                   "crop of the input view to zoom into; 1 keeps none.")
 @click.option("--test-fraction", type=click.FloatRange(0, 1, max_open=True), default=0.2,
               help="Fraction of episodes held out for testing (whole episodes).")
 @click.option("--split-seed", type=int, default=0, help="Seed of the train/test split.")
@@ -42,16 +45,16 @@ def _resolution(ctx: click.Context, param: click.Parameter, value: str) -> list[
 @stage_options
 @json_option
 @click.pass_obj
-def shard(app: AppContext, dataset: Path, resolution: list[int], test_fraction: float, split_seed: int,
-          shard_size_mb: float, camera_source: str, flow_source: str, mask_source: str, force: bool, workers: int,
-          quiet: bool, as_json: bool) -> None:
+def shard(app: AppContext, dataset: Path, resolution: list[int], input_scale: float, test_fraction: float,
+          split_seed: int, shard_size_mb: float, camera_source: str, flow_source: str, mask_source: str, force: bool,
+          workers: int, quiet: bool, as_json: bool) -> None:
     """Write DATASET's training tuples (the paper's equation 1) into shards/ with shards/index.json."""
     opened = Dataset.open(dataset)
     if not opened.manifest.episodes_of("robot"):
         raise NjfError(f"{opened.root} has no robot episodes to shard; capture some first")
-    params = {"resolution": resolution, "test_fraction": test_fraction, "split_seed": split_seed,
-              "shard_size_mb": shard_size_mb, "camera_source": camera_source, "flow_source": flow_source,
-              "mask_source": mask_source}
+    params = {"resolution": resolution, "input_scale": input_scale, "test_fraction": test_fraction,
+              "split_seed": split_seed, "shard_size_mb": shard_size_mb, "camera_source": camera_source,
+              "flow_source": flow_source, "mask_source": mask_source}
     progress = make_progress(quiet or as_json)
     shards = run_stage(opened, SHARD, params, force=force, workers=workers, progress=progress)
     index = run_stage(opened, SHARD_INDEX, {}, force=force, progress=progress)

@@ -14,15 +14,15 @@ import torch
 
 from njf_model.augment import randomise_input
 from njf_model.bounds import ray_bounds
-from njf_model.cameras import pixel_rays
+from njf_model.cameras import pixel_rays, scaled_intrinsics
 from njf_model.losses import RayTargets
 from njf_model.render import depths_around, stratified_depths
 
 
 @dataclass
 class StepBatch:
-    input_images: torch.Tensor  # (B, H, W, 3) uint8, randomised
-    input_K: torch.Tensor  # (B, 3, 3)
+    input_images: torch.Tensor  # (B, H, W, 3) uint8, randomised (or B, sH, sW, 3: the larger copy)
+    input_K: torch.Tensor  # (B, 3, 3) of the input images
     input_world_from_camera: torch.Tensor  # (B, 4, 4)
     input_depth: torch.Tensor  # (B, H, W) measured depth of the input view (m, 0 = invalid)
     input_mask: torch.Tensor  # (B, H, W) bool robot mask of the input view
@@ -76,18 +76,25 @@ def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator
 def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fine: int, near: float, far: float,
                depth_sigma: float, background_probability: float, patch_probability: float,
                generator: torch.Generator, input_view_fraction: float = 0.0,
-               box: tuple[torch.Tensor, torch.Tensor] | None = None) -> StepBatch:
+               box: tuple[torch.Tensor, torch.Tensor] | None = None, large_inputs: bool = False) -> StepBatch:
     """One step's batch from collated loader tensors (B timesteps of C cameras).
 
     With ``box`` (low, high world corners, see :mod:`njf_model.bounds`) each ray is sampled
     only inside it; a ray whose measured surface lies beyond its stretch is *empty*: it must
-    render nothing, which carves the robot's silhouette into the field.
+    render nothing, which carves the robot's silhouette into the field. With ``large_inputs``
+    the input view is the shards' larger copy of it, where they keep one (``input_rgb``), with
+    its K; its depth and mask stay at the training resolution.
     """
     size, cameras = batch["rgb"].shape[0], batch["rgb"].shape[1]
     inputs, targets = _pick_views(cameras, size, input_view_fraction, generator)
     rows = torch.arange(size)
-    input_images = randomise_input(batch["rgb"][rows, inputs], batch["mask"][rows, inputs], generator,
-                                   background_probability=background_probability,
+    input_K = batch["K"][rows, inputs]
+    if large_inputs and "input_rgb" in batch:
+        images, masks = batch["input_rgb"][rows, inputs], batch["input_mask"][rows, inputs]
+        input_K = scaled_intrinsics(input_K, images.shape[2] / batch["rgb"].shape[3])
+    else:
+        images, masks = batch["rgb"][rows, inputs], batch["mask"][rows, inputs]
+    input_images = randomise_input(images, masks, generator, background_probability=background_probability,
                                    patch_probability=patch_probability)
     pixels = torch.stack([_pick_pixels(batch["mask"][b, targets[b]], rays, robot_fraction, generator)
                           for b in range(size)])
@@ -111,7 +118,7 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     guided = depths_around(depth, (depth > 0) & inside, fine, depth_sigma, entry, exit_, generator=generator)
     sample_depths = torch.cat([stratified_depths(entry, exit_, (size, rays), coarse, jitter=True, generator=generator),
                                guided], -1)
-    return StepBatch(input_images, batch["K"][rows, inputs], batch["world_from_camera"][rows, inputs],
+    return StepBatch(input_images, input_K, batch["world_from_camera"][rows, inputs],
                      batch["depth"][rows, inputs], batch["mask"][rows, inputs], origins,
                      directions, torch.sort(sample_depths, -1).values, exit_, target_K, target_pose, batch["delta"],
                      ray_targets, anchors)

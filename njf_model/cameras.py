@@ -44,3 +44,11 @@ def project(points: Float[Tensor, "*batch N 3"], K: Float[Tensor, "*batch 3 3"],
     x = camera[..., 0] / safe_z * K[..., None, 0, 0] + K[..., None, 0, 2]
     y = camera[..., 1] / safe_z * K[..., None, 1, 1] + K[..., None, 1, 2]
     return torch.stack([x, y], dim=-1), z
+
+
+def scaled_intrinsics(K: Float[Tensor, "*batch 3 3"], s: float | Tensor) -> Float[Tensor, "*batch 3 3"]:
+    """K of the same view resized by s, pixel centres kept aligned (as njf_data.shards.resample does)."""
+    scaled = K.clone()
+    scaled[..., 0, 0], scaled[..., 1, 1], scaled[..., 0, 1] = K[..., 0, 0] * s, K[..., 1, 1] * s, K[..., 0, 1] * s
+    scaled[..., 0, 2], scaled[..., 1, 2] = (K[..., 0, 2] + 0.5) * s - 0.5, (K[..., 1, 2] + 0.5) * s - 0.5
+    return scaled

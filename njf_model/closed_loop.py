@@ -170,13 +170,15 @@ class SimWorld:
 
 @dataclass
 class Views:
-    """One camera frame at the two resolutions the loop uses, and the run's camera."""
+    """One camera frame at the resolutions the loop uses, and the run's camera."""
 
     model_size: tuple[int, int]
     track_size: tuple[int, int]
+    input_size: tuple[int, int] | None = None  # what the run's encoder takes (TrainedModel.input_resolution)
 
-    def model_image(self, rgb):
-        return resize_rgb(rgb, self.model_size)
+    def input_image(self, rgb):
+        """The frame as the run's encoder takes it."""
+        return resize_rgb(rgb, self.input_size or self.model_size)
 
     def track_gray(self, rgb):
         return gray(resize_rgb(rgb, self.track_size))
@@ -195,7 +197,7 @@ class Views:
 @dataclass
 class Reference:
     gray: np.ndarray               # (K, h, w) frames at the tracking resolution
-    images: np.ndarray             # (K, H, W, 3) frames at the run's resolution
+    images: np.ndarray             # (K, H, W, 3) frames as the run's encoder takes them (Views.input_image)
     tracks: np.ndarray             # (N, K, 2) model-resolution pixels
     markers: np.ndarray            # (K, M, 3) world metres (evaluation only)
     joints: np.ndarray             # (K, n) raw (evaluation only)
@@ -213,7 +215,7 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
         world.robot.settle(max_time=3.0)
         rgb = world.frame()
         frames.append(views.track_gray(rgb))
-        images.append(views.model_image(rgb))
+        images.append(views.input_image(rgb))
         markers.append(world.markers.positions(world.robot))
         joints.append(world.robot.joint_positions())
     frames = np.stack(frames)
@@ -322,7 +324,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             times["solve"].append(time.perf_counter() - start)
             times["total"].append(t_track + times["solve"][-1])
         else:
-            image = views.model_image(rgb)
+            image = views.input_image(rgb)
             goal = targets if task.targets == "2d" else reference.world_points[:, k]
             out = njf.step(image, points, goal, visible, u)
             for name, seconds in out.timings_s.items():

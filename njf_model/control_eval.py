@@ -64,7 +64,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     camera = camera or task.camera
     size = tuple(model.resolution)
     track_scale = task.track_scale or track_scale
-    views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))))
+    views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))), model.input_resolution)
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
                 "track_resolution": list(views.track_size), "params": params.to_json(),

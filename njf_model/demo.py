@@ -200,9 +200,9 @@ def _data_stages(plan: DemoPlan, data: Path, log: DemoLog, command_line: str) ->
     results.append(("segment", run_segment(dataset, segment_params(), workers=plan.workers,
                                            progress=log.stage_progress())))
     results.append(("track", run_track(dataset, track_params(), workers=plan.workers, progress=log.stage_progress())))
-    shard_params = {"resolution": list(plan.resolution), "test_fraction": plan.test_fraction, "split_seed": 0,
-                    "shard_size_mb": 256.0, "camera_source": "calibration", "flow_source": "extract-flow",
-                    "mask_source": "segment"}
+    shard_params = {"resolution": list(plan.resolution), "input_scale": 1.0, "test_fraction": plan.test_fraction,
+                    "split_seed": 0, "shard_size_mb": 256.0, "camera_source": "calibration",
+                    "flow_source": "extract-flow", "mask_source": "segment"}
     progress = log.stage_progress()
     results.append(("shard", run_stage(dataset, SHARD, shard_params, workers=plan.workers, progress=progress)))
     results.append(("shard-index", run_stage(dataset, SHARD_INDEX, {}, progress=progress)))

@@ -234,7 +234,7 @@ class Evaluator:
         far, s = self.model.far, self.scale
         records, jacobians = [], []
         for i, input_camera in enumerate(sample.camera_ids):
-            encoding = self.encode(sample.rgb[i], sample.K[i], sample.world_from_camera[i])
+            encoding = self.encode(self.model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
             jacobian = self.jacobian_record(sample, i, encoding)
             if jacobian is not None:
                 jacobians.append(jacobian)
@@ -295,7 +295,7 @@ class Evaluator:
                 for i in range(len(sample.camera_ids)):
                     rng = np.random.default_rng([self.options.seed, sample.step, i, int(ratio * 1000),
                                                  sum(map(ord, sample.episode))])
-                    image, covered = black_patches(sample.rgb[i], ratio, rng)
+                    image, covered = black_patches(self.model.input_image(sample, i), ratio, rng)
                     achieved.append(covered)
                     encoding = self.encode(image, sample.K[i], sample.world_from_camera[i])
                     for j in self.targets(i):

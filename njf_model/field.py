@@ -69,6 +69,8 @@ class FieldConfig:
     input_crop: bool = _ARCHITECTURE.input_crop  # encode the input image cropped to the robot box's projection
     box_low_m: tuple[float, float, float] | None = None  # the robot box (world) the crop frames
     box_high_m: tuple[float, float, float] | None = None
+    input_size: tuple[int, int] | None = None  # (width, height) the encoder sees (the training resolution);
+    # None: the input image's own. A cropped input may come from a larger image of the same view.
 
 
 @dataclass
@@ -149,8 +151,9 @@ class NeuralJacobianField(nn.Module):
                world_from_camera: Float[Tensor, "B 4 4"]) -> Encoding:
         crop_grid = None
         if self.config.input_crop and self.config.box_low_m is not None:
+            size = tuple(self.config.input_size) if self.config.input_size else None
             images, K, crop_grid = crop_to_box(images, K, world_from_camera, torch.tensor(self.config.box_low_m),
-                                               torch.tensor(self.config.box_high_m))
+                                               torch.tensor(self.config.box_high_m), size)
         features = self.encoder(images)
         volume = self.feature_input(features)
         if self.config.feature_skip:

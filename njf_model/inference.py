@@ -6,8 +6,11 @@ per-pixel Jacobians. Evaluation and control use only this.
     out = model.render(encoding, K, world_from_camera, pixels, delta=du)
     J2 = model.pixel_jacobians(encoding, K, world_from_camera, pixels)   # (N, 2, n)
 
-Images must be at the run's training resolution with K scaled accordingly (see
-``njf_data.shards.resample``); commands are normalised (docs/conventions.md).
+K is always the camera at the run's training resolution (see ``njf_data.shards.resample``).
+Rendered images are at that resolution; the encoded image may be larger when the run crops its
+input view (``model.input_crop``): pass the largest copy of the view the run was trained with
+(``model.input_resolution``, the shards' ``input_rgb``), as that is what its encoder learnt from.
+Commands are normalised (docs/conventions.md).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import torch
 
 from njf_data.errors import NjfError
 from njf_model.bounds import ray_bounds
-from njf_model.cameras import pixel_rays, to_camera
+from njf_model.cameras import pixel_rays, scaled_intrinsics, to_camera
 from njf_model.field import BEFORE_SETTINGS_EXISTED, Encoding, FieldConfig, FieldOutputs, NeuralJacobianField
 from njf_model.render import render_coarse_to_fine
 from njf_model.train import latest_checkpoint
@@ -63,6 +66,8 @@ class TrainedModel:
         self.resolution = tuple(meta["resolution"])
         box = meta.get("robot_box")
         self.box = None if box is None else (torch.tensor(box["low"]), torch.tensor(box["high"]))
+        # (width, height) of the input views the encoder was trained on: a larger copy the crop zooms into
+        self.input_resolution = tuple(meta.get("input_resolution") or self.resolution)
 
 
     @classmethod
@@ -81,12 +86,24 @@ class TrainedModel:
 
     @torch.no_grad()
     def encode(self, image, K, world_from_camera) -> Encoding:
-        """One view: image (H, W, 3) uint8 at the training resolution, K (3, 3), world_from_camera (4, 4)."""
+        """One view: image (H, W, 3) uint8 at the training resolution or, for a run that crops its input,
+        at :attr:`input_resolution`; K (3, 3) at the training resolution; world_from_camera (4, 4)."""
         image = _tensor(image, torch.uint8)
-        if tuple(image.shape[1::-1]) != self.resolution:
-            raise NjfError(f"the image is {image.shape[1]}x{image.shape[0]}, the model was trained at "
-                           f"{self.resolution[0]}x{self.resolution[1]}; resize it (and scale K) first")
-        return self.field.encode(image[None], _tensor(K)[None], _tensor(world_from_camera)[None])
+        size = tuple(image.shape[1::-1])
+        if size not in (self.resolution, self.input_resolution):
+            wanted = " or ".join(f"{w}x{h}" for w, h in dict.fromkeys((self.resolution, self.input_resolution)))
+            raise NjfError(f"the image is {size[0]}x{size[1]}, the model takes {wanted}; resize it first")
+        K = _tensor(K)
+        if size != self.resolution:
+            K = scaled_intrinsics(K, size[0] / self.resolution[0])
+        return self.field.encode(image[None], K[None], _tensor(world_from_camera)[None])
+
+    def input_image(self, sample, i: int) -> np.ndarray:
+        """Camera i of a shard sample as this run's encoder takes it: its larger copy where the run was
+        trained on one and the sample has it, else its image at the training resolution."""
+        if sample.input_rgb is not None and tuple(sample.input_rgb.shape[2:0:-1]) == self.input_resolution:
+            return sample.input_rgb[i]
+        return sample.rgb[i]
 
     @torch.no_grad()
     def query(self, encoding: Encoding, points) -> FieldOutputs:

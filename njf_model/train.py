@@ -208,7 +208,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     if config.model.jacobian not in JACOBIAN_FORMS:
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
-                               near_m=near, far_m=far, **world_coordinates, **asdict(config.model))
+                               near_m=near, far_m=far, input_size=tuple(index["resolution"]), **world_coordinates,
+                               **asdict(config.model))
     torch.manual_seed(config.seed)
     field = NeuralJacobianField(field_config)
     step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight,
@@ -235,6 +236,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
             "inference_coarse_samples": config.inference_coarse_samples,
             "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root.resolve()),
             "shard_inputs": index["inputs"],
+            "input_resolution": index.get("input_resolution") if config.model.input_crop else None,
             "sources": index["sources"]})
     end = min(config.steps, until) if until is not None else config.steps
     rays_per_step = config.batch_size * config.rays_per_image * world
@@ -250,7 +252,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                            fine=config.fine_samples, near=near, far=far, depth_sigma=config.depth_sigma_m,
                            background_probability=config.background_probability,
                            patch_probability=config.patch_probability, generator=generator,
-                           input_view_fraction=config.input_view_fraction, box=box_tensors)
+                           input_view_fraction=config.input_view_fraction, box=box_tensors,
+                           large_inputs=config.model.input_crop)
         losses = model(batch)
         if not torch.isfinite(losses["total"]):
             last = latest_checkpoint(run)

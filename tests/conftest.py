@@ -98,7 +98,8 @@ def tiny_finger_shards(root: Path, *, cameras: int, steps: int) -> Path:
     the smallest data a model test trains on."""
     assert njf("capture", "sim", root, "--robot", "finger", "--cameras", cameras, "--width", "64", "--height", "48",
                "--episodes", "3", "--steps", steps, "--calibration-views", "0", "--quiet") == 0
-    assert njf("shard", root, "--resolution", "32x24", "--test-fraction", "0.34", *ORACLE_SOURCES, "--quiet") == 0
+    assert njf("shard", root, "--resolution", "32x24", "--input-scale", "2", "--test-fraction", "0.34", *ORACLE_SOURCES,
+               "--quiet") == 0
     return root
 
 

@@ -63,7 +63,7 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
     for episode, step in samples:
         sample, truth = index.read(episode, step), _truth(root, episode, step)
         for i in range(2):
-            encoding = model.encode(sample.rgb[i], sample.K[i], sample.world_from_camera[i])
+            encoding = model.encode(sample.input_rgb[i], sample.K[i], sample.world_from_camera[i])  # the 2x copy
             for j in range(2):
                 out = model.render(encoding, sample.K[j], sample.world_from_camera[j], image_pixels(*SIZE),
                                    delta=sample.delta)
@@ -124,7 +124,7 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
     seen = np.where(inside, capture_depth[row.clip(0, 47), col.clip(0, 63)], -1)
     visible = inside & (np.abs(seen - z) <= np.maximum(0.005, 0.02 * z))
     assert visible.sum() == first["markers"]
-    encoding = model.encode(sample.rgb[i], sample.K[i], sample.world_from_camera[i])
+    encoding = model.encode(sample.input_rgb[i], sample.K[i], sample.world_from_camera[i])
     predicted = model.render(encoding, sample.K[i], sample.world_from_camera[i],
                              small[visible, 0].astype(np.float32)).jacobian.numpy()
     relative = np.linalg.norm((predicted - gt[visible]).reshape(len(predicted), -1), axis=1) / \

@@ -227,7 +227,8 @@ def test_stale_shards_are_refused_unless_allowed(tmp_path: Path, capsys) -> None
 def test_inference_renders_and_its_pixel_jacobians_predict_its_flow(shards: Path, trained: Path) -> None:
     model = TrainedModel.load(trained)
     sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
-    encoding = model.encode(sample.rgb[0], sample.K[0], sample.world_from_camera[0])
+    assert model.input_resolution == (64, 48) and sample.input_rgb.shape[1:3] == (48, 64)  # `njf shard` keeps 2x
+    encoding = model.encode(model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0])
     pixels = torch.tensor([[4.0, 5.0], [16.0, 12.0], [30.0, 2.0]])
     delta = torch.tensor([1e-3, -2e-3])
     rendered = model.render(encoding, sample.K[1], sample.world_from_camera[1], pixels, delta=delta)
@@ -235,7 +236,9 @@ def test_inference_renders_and_its_pixel_jacobians_predict_its_flow(shards: Path
     jacobians, _ = model.pixel_jacobians(encoding, sample.K[1], sample.world_from_camera[1], pixels)
     assert jacobians.shape == (3, 2, 2)
     assert torch.allclose(jacobians @ delta, rendered.flow, atol=1e-4 + 1e-2 * rendered.flow.abs().max())
-    with pytest.raises(Exception, match="trained at 32x24"):
+    small = model.encode(sample.rgb[0], sample.K[0], sample.world_from_camera[0])  # the training resolution works too
+    assert small.features.shape == encoding.features.shape and not torch.equal(small.features, encoding.features)
+    with pytest.raises(Exception, match="takes 32x24 or 64x48"):
         model.encode(np.zeros((10, 10, 3), np.uint8), sample.K[0], sample.world_from_camera[0])
 
 

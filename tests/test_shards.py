@@ -25,8 +25,8 @@ def finger(tmp_path_factory) -> Dataset:
     assert njf("capture", "sim", root, "--robot", "finger", "--cameras", "3", "--width", "64", "--height", "48",
                "--episodes", "5", "--steps", "4", "--calibration-views", "0", "--quiet") == 0
     # The plan counts ~23 kB per sample at 32x24 x 3 cameras: 0.05 MB shards hold 2 samples, so there are many.
-    assert njf("shard", root, "--resolution", "32x24", "--shard-size-mb", "0.05", "--test-fraction", "0.4",
-               *ORACLE, "--quiet") == 0
+    assert njf("shard", root, "--resolution", "32x24", "--input-scale", "2", "--shard-size-mb", "0.05",
+               "--test-fraction", "0.4", *ORACLE, "--quiet") == 0
     return Dataset.open(root)
 
 
@@ -61,6 +61,23 @@ def test_tar_round_trip_is_exact(tmp_path: Path) -> None:
     assert again.read_bytes() == (tmp_path / "train-000000.tar").read_bytes()  # deterministic bytes
 
 
+def test_the_input_view_is_kept_at_twice_the_resolution_on_request_and_round_trips(finger: Dataset, tmp_path: Path) -> None:
+    index = json.loads(finger.path("shards/index.json").read_text())
+    assert index["input_resolution"] == [64, 48]  # 2x the 32x24 training resolution: the whole capture here
+    sample = next(iter(ShardDataset(finger.path("shards"), "train", as_tensors=False)))
+    assert sample.input_rgb.shape == (3, 48, 64, 3) and sample.input_mask.shape == (3, 48, 64)
+    assert sample.input_scale == 2.0
+    # the same views: averaged 2x2, the large copy is the training image; its mask covers the same pixels
+    halved = sample.input_rgb.reshape(3, 24, 2, 32, 2, 3).astype(float).mean((2, 4))
+    assert np.abs(halved - sample.rgb).mean() < 2.0
+    assert (sample.input_mask[:, ::2, ::2] == sample.mask).mean() > 0.9
+    write_shard(tmp_path / "train-000000.tar", [sample])
+    again = next(iter(read_shard(tmp_path / "train-000000.tar", expected_samples=1)))
+    np.testing.assert_array_equal(again.input_rgb, sample.input_rgb)
+    np.testing.assert_array_equal(again.input_mask, sample.input_mask)
+    assert_same(again, sample)
+
+
 def test_index_describes_the_shards(finger: Dataset) -> None:
     index = json.loads(finger.path("shards/index.json").read_text())
     assert index["resolution"] == [32, 24] and index["camera_ids"] == ["cam00", "cam01", "cam02"]
@@ -83,6 +100,11 @@ def test_split_holds_out_whole_episodes(finger: Dataset) -> None:
         assert seen == {episode: 4 for episode in episodes}
 
 
+def _first_sample(folder: Path) -> tuple[str, int]:
+    first = ShardIndex.open(folder).index["samples"][0]
+    return first["episode"], first["step"]
+
+
 @pytest.mark.parametrize("shard_size_mb", [0.05, 1000.0])
 def test_two_ranks_times_two_workers_see_every_sample_once(finger: Dataset, tmp_path: Path,
                                                          shard_size_mb: float) -> None:
@@ -95,6 +117,8 @@ def test_two_ranks_times_two_workers_see_every_sample_once(finger: Dataset, tmp_
                    "--quiet") == 0
         folder = root / "shards"
         assert len(ShardIndex.open(folder).shards("train")) == 1
+        assert "input_resolution" not in ShardIndex.open(folder).index  # by default no larger copies are kept
+        assert ShardIndex.open(folder).read(*_first_sample(folder)).input_rgb is None
     everything = [(s["episode"], s["step"]) for s in ShardIndex.open(folder).index["samples"]
                   if s["episode"] in ShardIndex.open(folder).index["split"]["train"]]
     seen = []
@@ -157,8 +181,8 @@ def test_truncated_shard_names_the_shard_even_without_checksums(tmp_path: Path, 
 
 
 def test_rerun_is_skipped_and_capture_change_makes_shards_stale(finger: Dataset, capsys) -> None:
-    assert njf("shard", finger.root, "--resolution", "32x24", "--shard-size-mb", "0.05", "--test-fraction", "0.4",
-               *ORACLE, "--quiet", "--json") == 0
+    assert njf("shard", finger.root, "--resolution", "32x24", "--input-scale", "2", "--shard-size-mb", "0.05",
+               "--test-fraction", "0.4", *ORACLE, "--quiet", "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["shard"]["computed"] == 0 and result["index"]["computed"] == 0
 

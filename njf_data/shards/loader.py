@@ -47,7 +47,9 @@ def to_tensors(sample: TrainingTuple) -> dict:
             "world_from_camera": torch.from_numpy(sample.world_from_camera.astype(np.float32)),
             "command": torch.from_numpy(sample.command.astype(np.float32)),
             "delta": torch.from_numpy(sample.delta.astype(np.float32)),
-            "episode": sample.episode, "step": sample.step}
+            "episode": sample.episode, "step": sample.step,
+            **({} if sample.input_rgb is None else {"input_rgb": torch.from_numpy(sample.input_rgb),
+                                                    "input_mask": torch.from_numpy(sample.input_mask)})}
 
 
 @dataclass(frozen=True)

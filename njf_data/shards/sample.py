@@ -11,6 +11,12 @@ normalised command u_t and change δu_t. In the tar, the sample's key is
     <key>.<camera>.depth.png 16-bit millimetres, 0 = invalid
     <key>.<camera>.mask.png  8-bit, 255 = robot
     <key>.flow.npy           (C, H, W, 2) float16 pixels, NaN where the flow is unknown
+
+and, where the shards keep the input view at a higher resolution (``input_scale`` > 1 in the
+meta: the encoder's crop, njf_model/crop.py, then has real pixels to zoom into)::
+
+    <key>.<camera>.input_rgb.png   8-bit RGB at input_scale x the training resolution
+    <key>.<camera>.input_mask.png  its robot mask
 """
 
 from __future__ import annotations
@@ -32,7 +38,8 @@ class TrainingTuple:
     rgb (C, H, W, 3) uint8; depth (C, H, W) float32 metres, 0 = invalid; flow (C, H, W, 2)
     float32 pixels t -> t+1, NaN = unknown; mask (C, H, W) bool, True on the robot;
     K (C, 3, 3) and world_from_camera (C, 4, 4) float64; command and delta (n,) float64,
-    normalised (docs/conventions.md).
+    normalised (docs/conventions.md). ``input_rgb`` (C, sH, sW, 3) and ``input_mask`` (C, sH, sW):
+    the same views at ``input_scale`` = s times the resolution (their K is K scaled by s), or None.
     """
 
     episode: str
@@ -48,6 +55,9 @@ class TrainingTuple:
     delta: np.ndarray
     flow_source: str = ""
     mask_source: str = ""
+    input_rgb: np.ndarray | None = None
+    input_mask: np.ndarray | None = None
+    input_scale: float = 1.0
 
     @property
     def key(self) -> str:
@@ -73,11 +83,17 @@ def encode(sample: TrainingTuple) -> list[tuple[str, bytes]]:
             "K": sample.K.tolist(), "world_from_camera": sample.world_from_camera.tolist(),
             "command": sample.command.tolist(), "delta": sample.delta.tolist(),
             "flow_source": sample.flow_source, "mask_source": sample.mask_source}
+    if sample.input_rgb is not None:
+        meta["input_scale"] = sample.input_scale
     members = [(f"{key}.meta.json", json.dumps(meta).encode())]
     for c, camera in enumerate(sample.camera_ids):
         members.append((f"{key}.{camera}.rgb.png", _png(np.ascontiguousarray(sample.rgb[c][..., ::-1]))))
         members.append((f"{key}.{camera}.depth.png", _png(metres_to_mm(sample.depth[c]))))
         members.append((f"{key}.{camera}.mask.png", _png(sample.mask[c].astype(np.uint8) * 255)))
+        if sample.input_rgb is not None:
+            large = np.ascontiguousarray(sample.input_rgb[c][..., ::-1])
+            members.append((f"{key}.{camera}.input_rgb.png", _png(large)))
+            members.append((f"{key}.{camera}.input_mask.png", _png(sample.input_mask[c].astype(np.uint8) * 255)))
     flow = io.BytesIO()
     np.save(flow, sample.flow.astype(np.float16), allow_pickle=False)
     members.append((f"{key}.flow.npy", flow.getvalue()))
@@ -99,8 +115,15 @@ def decode(members: dict[str, bytes]) -> TrainingTuple:
     depth = np.stack([_decode_png(members[f"{c}.depth.png"], cv2.IMREAD_UNCHANGED) for c in cameras])
     mask = np.stack([_decode_png(members[f"{c}.mask.png"], cv2.IMREAD_UNCHANGED) > 127 for c in cameras])
     flow = np.load(io.BytesIO(members["flow.npy"]), allow_pickle=False).astype(np.float32)
+    input_rgb = input_mask = None
+    if "input_scale" in meta:
+        input_rgb = np.ascontiguousarray(np.stack([
+            _decode_png(members[f"{c}.input_rgb.png"], cv2.IMREAD_COLOR)[..., ::-1] for c in cameras]))
+        input_mask = np.stack([_decode_png(members[f"{c}.input_mask.png"], cv2.IMREAD_UNCHANGED) > 127
+                               for c in cameras])
     return TrainingTuple(meta["episode"], meta["step"], cameras, np.ascontiguousarray(rgb),
                          depth.astype(np.float32) / np.float32(1000.0), flow, mask,
                          np.asarray(meta["K"], dtype=np.float64), np.asarray(meta["world_from_camera"], np.float64),
                          np.asarray(meta["command"], np.float64), np.asarray(meta["delta"], np.float64),
-                         meta.get("flow_source", ""), meta.get("mask_source", ""))
+                         meta.get("flow_source", ""), meta.get("mask_source", ""), input_rgb, input_mask,
+                         float(meta.get("input_scale", 1.0)))

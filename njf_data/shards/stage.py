@@ -85,22 +85,38 @@ def _episode_samples(dataset: Dataset, params: Mapping[str, Any], episode: str, 
             previous = observation
 
 
+def input_size(size: tuple[int, int], capture_size: tuple[int, int], input_scale: float) -> tuple[int, int]:
+    """(width, height) the input view is kept at: ``input_scale`` x the training resolution, at most the
+    capture's."""
+    scale = min(float(input_scale), capture_size[0] / size[0])
+    return int(round(size[0] * scale)), int(round(size[1] * scale))
+
+
 def _make_tuple(episode, obs, following, cameras, frames, size, low, high, params) -> TrainingTuple:
-    rgb, depth, flow, mask, Ks, poses = [], [], [], [], [], []
+    rgb, depth, flow, mask, Ks, poses, input_rgb, input_mask = [], [], [], [], [], [], [], []
+    wanted = params.get("input_scale", 1)
     for camera in cameras:
         frame = obs.frames[camera]
         s = resample.scale_factor((frame.rgb.shape[1], frame.rgb.shape[0]), size)
         K, world_from_camera = frames.camera(camera)
+        robot = frames.mask(camera, obs.index)
         rgb.append(resample.resize_rgb(frame.rgb, size))
         depth.append(resample.resize_depth(frame.depth_m, size))
         flow.append(resample.resize_flow(frames.flow(camera, obs.index), size))
-        mask.append(resample.resize_nearest(frames.mask(camera, obs.index), size))
+        mask.append(resample.resize_nearest(robot, size))
         Ks.append(resample.scale_intrinsics(K, s))
         poses.append(world_from_camera)
+        if wanted > 1:
+            large = input_size(size, (frame.rgb.shape[1], frame.rgb.shape[0]), wanted)
+            input_rgb.append(resample.resize_rgb(frame.rgb, large))
+            input_mask.append(resample.resize_nearest(robot, large))
     u, u_next = normalize(obs.command, low, high), normalize(following.command, low, high)
+    larger = bool(input_rgb) and input_rgb[0].shape[1] > size[0]
     return TrainingTuple(episode, obs.index, list(cameras), np.stack(rgb), np.stack(depth), np.stack(flow),
                          np.stack(mask), np.stack(Ks), np.stack(poses), u, u_next - u,
-                         params["flow_source"], params["mask_source"])
+                         params["flow_source"], params["mask_source"],
+                         np.stack(input_rgb) if larger else None, np.stack(input_mask) if larger else None,
+                         input_rgb[0].shape[1] / size[0] if larger else 1.0)
 
 
 def compute_shard(ctx: UnitContext) -> dict:
@@ -167,6 +183,10 @@ def compute_index(ctx: UnitContext) -> dict:
         "counts": {split: sum(s["samples"] for s in shards if s["split"] == split) for split in ("train", "test")},
         "stats": stats.finalize(stats.merge(partials)),
     }
+    capture = dataset.manifest.cameras[0]
+    large = input_size(tuple(params["resolution"]), (capture.width, capture.height), params.get("input_scale", 1))
+    if large[0] > params["resolution"][0]:
+        index["input_resolution"] = list(large)
     validate(index, INDEX_SCHEMA, f"{SHARDS_DIR}/{INDEX_NAME}")
     ctx.output(f"{SHARDS_DIR}/{INDEX_NAME}").write_text(json.dumps(index, indent=1) + "\n")
     return {"train": index["counts"]["train"], "test": index["counts"]["test"]}
