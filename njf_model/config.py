@@ -36,8 +36,8 @@ class ModelConfig:
 @dataclass
 class TrainConfig:
     steps: int = 3000
-    batch_size: int = 4  # timesteps (input images) per step
-    rays_per_image: int = 512  # target rays rendered per input image
+    batch_size: int = 8  # timesteps (input images) per step: the Jacobian learns from configurations
+    rays_per_image: int = 384  # target rays rendered per input image
     learning_rate: float = 2e-3
     final_learning_rate_fraction: float = 0.05  # cosine decay to this fraction of the rate
     coarse_samples: int = 16  # stratified samples per training ray
