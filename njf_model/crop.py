@@ -6,8 +6,8 @@ robot box (:mod:`njf_model.bounds`) projects, at the same output size, spends th
 pixels on the robot instead of the table and the backdrop. The crop is a change of
 intrinsics: the cropped image is what a camera with ``K_crop`` would see, so the field
 projects points with ``K_crop`` and nothing else changes. The box is fixed for a run, so a
-fixed camera always gets the same crop. The source image may be larger than the crop (shards keep
-the input view at twice the training resolution, njf_data/shards/sample.py): then the zoom shows
+fixed camera always gets the same crop. The source image may be larger than the crop (`njf shard
+--input-scale` keeps such copies of the input view, njf_data/shards/sample.py): then the zoom shows
 detail the training resolution does not have.
 """
 
