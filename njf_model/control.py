@@ -54,6 +54,7 @@ class ControlParams:
     min_opacity: float = 0.5       # a ray rendering less than this hits nothing: its point is ignored
     # ... and in the depth window of a guided ray, which holds only part of a soft surface's opacity
     min_guided_opacity: float = 0.2
+    min_guess_opacity: float = 0.05  # a first render with this much opacity places the next step's samples
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
 
@@ -218,11 +219,12 @@ class JacobianController:
         self._K_t = torch.as_tensor(self.K, dtype=torch.float32)
         self._pose_t = torch.as_tensor(self.pose, dtype=torch.float32)
         self.depth_guess: np.ndarray | None = None
+        self.confirmed: np.ndarray | None = None  # per point: its ray has rendered a full hit
         self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
         self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
 
     def reset(self) -> None:
-        self.depth_guess = None
+        self.depth_guess, self.confirmed = None, None
         self.damping_scale, self._last_step = 1.0, None
 
     def _judge_last_step(self, targets: np.ndarray, used: np.ndarray, error: np.ndarray) -> None:
@@ -260,10 +262,17 @@ class JacobianController:
             self.model.field.bind(encoding), self._K_t, self._pose_t, points, self.model.near,
             self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
             guided=p.guided_samples, guide_width_m=p.guide_width_m, box=self.model.box)
-        hit = opacity.numpy() >= np.where(np.isfinite(guess) if guess is not None else False,
-                                          p.min_guided_opacity, p.min_opacity)
         previous = guess if guess is not None else np.full(len(points), np.nan)
-        self.depth_guess = np.where(hit, depth.numpy(), previous)  # a miss keeps its last guess
+        confirmed = self.confirmed if self.confirmed is not None and len(self.confirmed) == len(points) \
+            else np.zeros(len(points), bool)
+        # A guided ray holds only part of a soft surface's opacity, so it counts with less; but only for a
+        # point whose ray once rendered a full hit.
+        hit = opacity.numpy() >= np.where(confirmed & np.isfinite(previous), p.min_guided_opacity, p.min_opacity)
+        self.confirmed = confirmed | hit
+        # A ray that rendered some surface, too little to count (a silhouette pixel), still gets a depth
+        # guess: next step it is rendered around it, cheaply, instead of coarse-to-fine again.
+        seen = (opacity.numpy() >= p.min_guess_opacity) & ~np.isfinite(previous)
+        self.depth_guess = np.where(hit | seen, depth.numpy(), previous)  # a miss keeps its last guess
         if targets.shape[-1] == 2:
             J = projection_jacobians(surface, J3, self._K_t, self._pose_t).numpy().astype(np.float64)
             error = np.asarray(targets, np.float64) - points
