@@ -17,6 +17,7 @@ import torch
 from njf_data.errors import NjfError
 from njf_data.shards import ShardIndex
 from njf_data.shards.loader import to_tensors
+from njf_model.cameras import project
 from njf_model.shapes import Float, Tensor, shaped
 
 
@@ -30,11 +31,9 @@ def _seen_as_robot(points: np.ndarray, masks: np.ndarray, K: np.ndarray, pose: n
         if c == source:
             continue
         dilated = cv2.dilate(masks[c].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        camera = (points - pose[c, :3, 3]) @ pose[c, :3, :3]
-        z = camera[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            col = np.round(camera[:, 0] / z * K[c, 0, 0] + K[c, 0, 2])
-            row = np.round(camera[:, 1] / z * K[c, 1, 1] + K[c, 1, 2])
+        pixels, z = (v.numpy() for v in project(torch.from_numpy(points), torch.from_numpy(K[c]),
+                                                torch.from_numpy(pose[c])))
+        col, row = np.round(pixels[:, 0]), np.round(pixels[:, 1])
         inside = (z > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
         seen += inside
         votes[inside] += dilated[row[inside].astype(int), col[inside].astype(int)]
@@ -48,8 +47,8 @@ def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, point
     Masks carry wrong pixels, and a robot pixel at a silhouette often has the depth of what lies
     behind it: lifted, such a pixel lands metres away, where the other cameras see no robot. So a
     lifted point counts only if at least ``agreement`` of the other cameras that see it see robot
-    there (the visual hull; with one camera every point counts), and the ``quantile`` of the kept points on either side of each axis ignores
-    the few wrong ones left.
+    there (the visual hull; with one camera every point counts), and the ``quantile`` of the kept
+    points on either side of each axis ignores the few wrong ones left.
     """
     rng = np.random.default_rng(seed)
     lifted = []

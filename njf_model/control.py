@@ -19,11 +19,13 @@ step achieved is compared with the reduction its Jacobians predicted, and λ gro
 step that achieved less than a quarter of it, shrinks (/2, down to ``damping``) after one that
 achieved more than three quarters, and starts again from ``damping`` at each new reference step.
 Where the learnt Jacobian is wrong (a joint the camera barely sees), steps along it stop paying
-off and get damped, instead of walking that joint away while the loop waits at a step. Rendering: the first step samples every ray coarse-to-fine over
-[near, far]; later steps sample only ``guided_samples`` depths within ``guide_width_m`` of the
-depth the same point had at the previous step (tracked points stay on the surface), which is
-what makes the loop fast. The renderer takes any ``query(points) -> FieldOutputs`` function, so a
-hand-built field can stand in for a trained one (tests).
+off and get damped, instead of walking that joint away while the loop waits at a step.
+
+Rendering: the first step samples every ray coarse-to-fine over [near, far]; later steps sample
+only ``guided_samples`` depths within ``guide_width_m`` of the depth the same point had at the
+previous step (tracked points stay on the surface), which is what makes the loop fast. The
+renderer takes any ``query(points) -> FieldOutputs`` function, so a hand-built field can stand
+in for a trained one (tests).
 """
 
 from __future__ import annotations

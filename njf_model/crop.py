@@ -18,7 +18,7 @@ import itertools
 import torch
 import torch.nn.functional as F
 
-from njf_model.cameras import to_camera
+from njf_model.cameras import project
 from njf_model.shapes import Float, Tensor, UInt8, shaped
 
 
@@ -32,10 +32,8 @@ def crop_windows(K: Float[Tensor, "B 3 3"], world_from_camera: Float[Tensor, "B 
     image's pixel coordinates (pixel centres at integers: the image spans [-0.5, W - 0.5])."""
     width, height = output_size
     corners = torch.tensor(list(itertools.product(*zip(low.tolist(), high.tolist()))), dtype=K.dtype)
-    camera = to_camera(corners.expand(K.shape[0], 8, 3), world_from_camera)
-    z = camera[..., 2]
-    x = camera[..., 0] / z.clamp(min=1e-6) * K[:, None, 0, 0] + K[:, None, 0, 2]
-    y = camera[..., 1] / z.clamp(min=1e-6) * K[:, None, 1, 1] + K[:, None, 1, 2]
+    pixels, z = project(corners.expand(K.shape[0], 8, 3), K, world_from_camera)
+    x, y = pixels[..., 0], pixels[..., 1]
     x0, x1, y0, y1 = x.amin(1) - 0.5, x.amax(1) + 0.5, y.amin(1) - 0.5, y.amax(1) + 0.5
     scale = torch.maximum((x1 - x0) / width, (y1 - y0) / height)
     corner = torch.stack([(x0 + x1) / 2 - scale * width / 2, (y0 + y1) / 2 - scale * height / 2], -1)

@@ -203,13 +203,12 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     if config.model.input_crop and box is None:
         raise NjfError("model.input_crop=true crops the input view to the robot box: keep robot_box=true, "
                        "or give --set model.input_crop=false")
-    if box is not None:
-        world_coordinates.update(box_low_m=tuple(box[0]), box_high_m=tuple(box[1]))
+    box_corners = {} if box is None else {"box_low_m": tuple(box[0]), "box_high_m": tuple(box[1])}
     if config.model.jacobian not in JACOBIAN_FORMS:
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
                                near_m=near, far_m=far, input_size=tuple(index["resolution"]), **world_coordinates,
-                               **asdict(config.model))
+                               **box_corners, **asdict(config.model))
     torch.manual_seed(config.seed)
     field = NeuralJacobianField(field_config)
     step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight,
