@@ -57,6 +57,7 @@ class ControlParams:
     # ... and in the depth window of a guided ray, which holds only part of a soft surface's opacity
     min_guided_opacity: float = 0.2
     min_guess_opacity: float = 0.05  # a first render with this much opacity places the next step's samples
+    recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
 
@@ -160,10 +161,14 @@ def projection_jacobians(points: torch.Tensor, jacobians: torch.Tensor, K: torch
 @torch.no_grad()
 def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, far: float, *,
                       depth_guess: np.ndarray | None = None, coarse: int = 64, fine: int = 16,
-                      guided: int = 8, guide_width_m: float = 0.03, box=None):
+                      guided: int = 8, guide_width_m: float = 0.03, box=None, skip: np.ndarray | None = None,
+                      n_commands: int | None = None):
     """Render the rays through ``pixels`` (N, 2): (surface (N, 3), Jacobian (N, 3, n) world,
     z-depth (N,), opacity (N,)) as torch tensors. With ``depth_guess`` (N,) (NaN where unknown),
     guessed rays take ``guided`` evenly spaced depths within ``guide_width_m`` of the guess.
+    Rays marked in ``skip`` (N,) bool are not rendered: they come back as rays that hit nothing
+    (opacity 0, the surface at the far end of their stretch, no motion); ``n_commands`` sizes
+    the Jacobian when no ray is rendered at all.
     ``box`` (low, high world corners: the run's robot box, ``TrainedModel.box``) narrows each ray's
     stretch (:func:`njf_model.bounds.ray_bounds`); without it every ray spans [near, far]."""
     K, pose = torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(world_from_camera, dtype=torch.float32)
@@ -171,10 +176,12 @@ def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, f
     origins, directions = pixel_rays(K[None], pose[None], pixels[None])
     entry, exit_, _ = ray_bounds(origins, directions, box, near, far)
     N = pixels.shape[0]
-    surface, jacobian = torch.zeros(N, 3), None
-    depth, opacity = torch.zeros(N), torch.zeros(N)
+    surface = origins[0] + exit_[0, :, None] * directions[0]
+    jacobian = None if n_commands is None else torch.zeros(N, 3, n_commands)
+    depth, opacity = exit_[0].clone(), torch.zeros(N)
     known = np.zeros(N, bool) if depth_guess is None or guided <= 0 else np.isfinite(depth_guess)
-    groups = [(np.flatnonzero(known), "guided"), (np.flatnonzero(~known), "full")]
+    rendered = np.ones(N, bool) if skip is None else ~np.asarray(skip, bool)
+    groups = [(np.flatnonzero(known & rendered), "guided"), (np.flatnonzero(~known & rendered), "full")]
     for rows, kind in groups:
         if rows.size == 0:
             continue
@@ -194,6 +201,8 @@ def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, f
         # ray misses at its far end).
         along = ((out.surface[0] - o[0]) * d[0]).sum(-1) / (d[0] * d[0]).sum(-1)
         depth[index], opacity[index] = along, out.opacity[0]
+    if jacobian is None:
+        raise ValueError("no ray was rendered: pass n_commands to size the Jacobian")
     return surface, jacobian, depth, opacity
 
 
@@ -222,11 +231,13 @@ class JacobianController:
         self._pose_t = torch.as_tensor(self.pose, dtype=torch.float32)
         self.depth_guess: np.ndarray | None = None
         self.confirmed: np.ndarray | None = None  # per point: its ray has rendered a full hit
+        self.empty: np.ndarray | None = None  # per point: its ray's last full render showed nothing
+        self._steps = 0
         self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
         self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
 
     def reset(self) -> None:
-        self.depth_guess, self.confirmed = None, None
+        self.depth_guess, self.confirmed, self.empty, self._steps = None, None, None, 0
         self.damping_scale, self._last_step = 1.0, None
 
     def _judge_last_step(self, targets: np.ndarray, used: np.ndarray, error: np.ndarray) -> None:
@@ -259,11 +270,19 @@ class JacobianController:
         encoding = self.model.encode(image, self.K, self.pose)
         timings["encode"] = time.perf_counter() - start
         start = time.perf_counter()
-        guess = self.depth_guess if self.depth_guess is not None and len(self.depth_guess) == len(points) else None
+        n = len(points)
+        guess = self.depth_guess if self.depth_guess is not None and len(self.depth_guess) == n else None
+        # A ray that showed nothing (a point that left the robot, or never was on it) costs a full
+        # coarse-to-fine render for nothing: it is looked at again only every few steps, staggered
+        # over the points so each step renders a share of them.
+        empty = self.empty if self.empty is not None and len(self.empty) == n else np.zeros(n, bool)
+        skip = empty & ((np.arange(n) + self._steps) % max(p.recheck_every, 1) != 0)
+        self._steps += 1
         surface, J3, depth, opacity = surface_jacobians(
             self.model.field.bind(encoding), self._K_t, self._pose_t, points, self.model.near,
             self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
-            guided=p.guided_samples, guide_width_m=p.guide_width_m, box=self.model.box)
+            guided=p.guided_samples, guide_width_m=p.guide_width_m, box=self.model.box, skip=skip,
+            n_commands=len(u))
         previous = guess if guess is not None else np.full(len(points), np.nan)
         confirmed = self.confirmed if self.confirmed is not None and len(self.confirmed) == len(points) \
             else np.zeros(len(points), bool)
@@ -275,6 +294,7 @@ class JacobianController:
         # guess: next step it is rendered around it, cheaply, instead of coarse-to-fine again.
         seen = (opacity.numpy() >= p.min_guess_opacity) & ~np.isfinite(previous)
         self.depth_guess = np.where(hit | seen, depth.numpy(), previous)  # a miss keeps its last guess
+        self.empty = np.where(skip, empty, ~np.isfinite(self.depth_guess))
         if targets.shape[-1] == 2:
             J = projection_jacobians(surface, J3, self._K_t, self._pose_t).numpy().astype(np.float64)
             error = np.asarray(targets, np.float64) - points

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from conftest import njf, tiny_finger_shards
+from njf_model import control
 from njf_model.broyden import BroydenController
 from njf_model.cameras import project
 from njf_model.control import (ControlParams, JacobianController, box_qp, projection_jacobians, solve,
@@ -66,6 +68,51 @@ def test_guided_rendering_matches_the_full_rendering(rendered) -> None:
                                guided=16, guide_width_m=0.03)
     assert torch.allclose(guided[0], surface, atol=6e-3)  # within the guided samples spacing (4 mm)
     assert torch.allclose(guided[1], J3, atol=2e-3)
+
+
+def half_wall_query(points: torch.Tensor) -> FieldOutputs:
+    """The wall, only where x < 0: rays right of the image centre see nothing."""
+    out = wall_query(points)
+    return FieldOutputs(out.density * (points[..., 0] < 0).float(), out.rgb, out.jacobian)
+
+
+class HalfWallModel:
+    """What the controller needs of a trained model, over the half wall."""
+
+    near, far, coarse, fine, box = 0.5, 1.5, 64, 16, None
+    field = SimpleNamespace(bind=lambda encoding: half_wall_query)
+
+    def encode(self, image, K, world_from_camera):
+        return None
+
+
+def test_skipped_rays_come_back_empty_and_the_others_unchanged(rendered) -> None:
+    pixels, surface, J3 = rendered
+    skip = np.arange(len(pixels)) % 2 == 1
+    out = surface_jacobians(wall_query, K, POSE, pixels, 0.5, 1.5, coarse=200, fine=32, skip=skip)
+    assert torch.allclose(out[0][~skip], surface[~skip]) and torch.allclose(out[1][~skip], J3[~skip])
+    assert (out[3][skip] == 0).all() and (out[1][skip] == 0).all()
+    nothing = surface_jacobians(wall_query, K, POSE, pixels, 0.5, 1.5, skip=np.ones(len(pixels), bool), n_commands=3)
+    assert nothing[1].shape == (len(pixels), 3, 3) and (nothing[3] == 0).all()
+
+
+def test_rays_that_show_nothing_are_rendered_again_only_every_few_steps(monkeypatch) -> None:
+    skips = []
+    real = control.surface_jacobians
+
+    def spy(*args, skip=None, **kwargs):
+        skips.append(skip.copy())
+        return real(*args, skip=skip, **kwargs)
+
+    monkeypatch.setattr(control, "surface_jacobians", spy)
+    points = np.array([[x, y] for x in (3.0, 28.0) for y in (4.0, 12.0, 20.0)])  # left three hit, right three miss
+    controller = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(), ControlParams(recheck_every=4))
+    for _ in range(9):
+        result = controller.step(None, points, points + 1.0, np.ones(len(points), bool), np.zeros(3))
+        assert result.used.tolist() == [True] * 3 + [False] * 3
+    skips = np.array(skips)
+    assert not skips[0].any() and not skips[:, :3].any()  # the first look renders all; hits are never skipped
+    assert (skips[1:, 3:] == False).sum(0).tolist() == [2, 2, 2]  # noqa: E712 (each miss: once in 4 steps)
 
 
 def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
