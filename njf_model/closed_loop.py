@@ -48,7 +48,10 @@ TASKS_DIR = Path(__file__).parent / "tasks"
 SCENARIOS = ("clean", "occluded", "background")
 SETTLE_S = 0.6  # sim seconds the robot gets to move after each command
 FINGERTIP_PREFIX = "fingertip"  # markers (sites njf_marker_fingertip_*) that the fingertip error uses
-MIN_VISIBLE = 0.5  # a reference step counts as reached only while this fraction of its points is tracked
+# A reference step counts as reached only while this fraction of its points is tracked. Not a half:
+# the occluded scenes' posts hide 55-60% of poppy's points for good, and at 0.5 neither controller
+# could ever advance; a quarter (50 of 200 points) still judges the pose on many points.
+MIN_VISIBLE = 0.25
 
 
 # --- tasks -----------------------------------------------------------------------------------
