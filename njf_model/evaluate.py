@@ -54,6 +54,13 @@ def depth_error_mm(predicted: np.ndarray, reference: np.ndarray, where: np.ndarr
     return float(np.abs(predicted - reference)[valid].mean() * 1000.0) if valid.any() else float("nan")
 
 
+def depth_median_error_mm(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray, far: float) -> float:
+    """Median |predicted - reference| in mm over the same pixels as :func:`depth_error_mm`: the
+    mean is carried by a few silhouette and self-occlusion pixels, the median by the rest."""
+    valid = where & (reference > 0) & (reference <= far)
+    return float(np.median(np.abs(predicted - reference)[valid]) * 1000.0) if valid.any() else float("nan")
+
+
 def flow_error_px(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray) -> float:
     """Mean end-point error in px over ``where`` pixels whose reference flow is known (NaN if none)."""
     valid = where & np.isfinite(reference).all(-1)
@@ -253,6 +260,8 @@ class Evaluator:
                         for pixels, where in (("all", everywhere), ("robot", robot[j])):
                             if d is not None:
                                 v[f"depth_{depth_ref}_{pixels}_mm"] = depth_error_mm(d, depth_image, where, far)
+                                v[f"depth_{depth_ref}_{pixels}_median_mm"] = depth_median_error_mm(
+                                    d, depth_image, where, far)
                             error = flow_error_px(f, flow_image, where)
                             v[f"flow_{flow_ref}_{pixels}_px"] = error
                             v[f"flow_{flow_ref}_{pixels}_capture_px"] = error / s
@@ -363,8 +372,8 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
     table = _aggregate(records, evaluator.camera_ids)
     reference = "groundtruth" if evaluator.has_truth else None
 
-    def headline(quantity: str, pixels: str) -> float | None:
-        name = (f"depth_{reference or 'captured'}_{pixels}_mm" if quantity == "depth"
+    def headline(quantity: str, pixels: str, statistic: str = "") -> float | None:
+        name = (f"depth_{reference or 'captured'}_{pixels}_{statistic}mm" if quantity == "depth"
                 else f"flow_{reference or 'shard'}_{pixels}_px")
         return table[name]["model"]["overall"]["mean"]
 
@@ -377,6 +386,7 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
         "capture_scale": evaluator.scale, "far_m": model.far, "ground_truth": evaluator.has_truth,
         "sources": evaluator.index["sources"], "headline_reference": reference or "captured depth, shard flow",
         "depth_error_robot_mm": headline("depth", "robot"), "depth_error_all_mm": headline("depth", "all"),
+        "depth_median_error_robot_mm": headline("depth", "robot", "median_"),
         "flow_error_robot_px": headline("flow", "robot"), "flow_error_all_px": headline("flow", "all"),
         "metrics": table, "jacobian": _jacobian_summary(jacobians, model.command_names),
         "occlusion_sweep": evaluator.sweep(samples, options.occlusion_ratios) if options.occlusion_ratios else None,

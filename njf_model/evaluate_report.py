@@ -23,8 +23,9 @@ def _cell(entry: dict | None, digits: int = 3) -> str:
 def _metric_label(name: str) -> tuple[str, int]:
     """("depth groundtruth robot (mm)", decimals) of a metric name."""
     quantity, reference, pixels, *unit = name.split("_")
+    statistic = " median" if unit[0] == "median" else ""
     unit = "px at capture" if unit == ["capture", "px"] else unit[-1]
-    return f"{quantity} {reference} {pixels} ({unit})", 1 if unit == "mm" else 3
+    return f"{quantity} {reference} {pixels}{statistic} ({unit})", 1 if unit == "mm" else 3
 
 
 TABLE_HEADER = ["metric", "model", "input view", "other views", "zero motion", "training mean"]
@@ -56,7 +57,7 @@ def markdown_report(document: dict) -> str:
              f"(capture {d['capture_resolution'][0]}x{d['capture_resolution'][1]}); sources {d['sources']}. "
              "Mean ± std over rendered images; see docs/evaluation.md.", "",
              f"Headline (against {d['headline_reference']}): depth {_number(d['depth_error_all_mm'])} mm all / "
-             f"{_number(d['depth_error_robot_mm'])} mm robot; flow {_number(d['flow_error_all_px'])} px all / "
+             f"{_number(d['depth_error_robot_mm'])} mm robot (median {_number(d.get('depth_median_error_robot_mm'))}); flow {_number(d['flow_error_all_px'])} px all / "
              f"{_number(d['flow_error_robot_px'])} px robot.", ""]
     lines += _markdown_table(TABLE_HEADER, table_rows(d)) + ["", "## Per input camera (model)", ""]
     per_camera = [[_metric_label(name)[0]] + [_cell(p["model"]["per_camera"][c], _metric_label(name)[1])

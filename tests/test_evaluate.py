@@ -55,8 +55,8 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
     root = Path(document["dataset"])
     model, index = TrainedModel.load(run), ShardIndex.open(root / "shards")
     far = model.far
-    mine = {"depth_groundtruth_robot_mm": [], "depth_captured_all_mm": [], "flow_groundtruth_all_px": [],
-            "flow_shard_robot_px": []}
+    mine = {"depth_groundtruth_robot_mm": [], "depth_groundtruth_robot_median_mm": [], "depth_captured_all_mm": [],
+            "flow_groundtruth_all_px": [], "flow_shard_robot_px": []}
     zero_motion_robot = []
     samples = sorted({(r["episode"], r["step"]) for r in document["records"]})
     assert len(samples) == 2
@@ -71,6 +71,7 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
                 robot, gt_depth, gt_flow = truth["robot"][j], truth["depth"][j], truth["flow"][j]
                 ok = robot & (gt_depth > 0) & (gt_depth <= far)
                 mine["depth_groundtruth_robot_mm"].append(1000 * np.mean(np.abs(depth - gt_depth)[ok]))
+                mine["depth_groundtruth_robot_median_mm"].append(1000 * np.median(np.abs(depth - gt_depth)[ok]))
                 ok = (sample.depth[j] > 0) & (sample.depth[j] <= far)
                 mine["depth_captured_all_mm"].append(1000 * np.mean(np.abs(depth - sample.depth[j])[ok]))
                 known = ~np.isnan(gt_flow[..., 0])
@@ -84,6 +85,9 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
         assert overall["mean"] == pytest.approx(np.mean(values), rel=1e-4, abs=1e-6), name
         assert overall["std"] == pytest.approx(np.std(values), rel=1e-3, abs=1e-6), name
     assert document["depth_error_robot_mm"] == pytest.approx(np.mean(mine["depth_groundtruth_robot_mm"]), rel=1e-4)
+    assert document["depth_median_error_robot_mm"] == pytest.approx(
+        np.mean(mine["depth_groundtruth_robot_median_mm"]), rel=1e-4)
+    assert "| depth groundtruth robot median (mm) |" in (run / "metrics.md").read_text()
     assert document["flow_error_all_px"] == pytest.approx(np.mean(mine["flow_groundtruth_all_px"]), rel=1e-4)
     zero = document["metrics"]["flow_shard_robot_px"]["zero_motion"]["overall"]["mean"]
     assert zero == pytest.approx(np.mean(zero_motion_robot), rel=1e-4)
