@@ -57,6 +57,7 @@ class ControlParams:
     # ... and in the depth window of a guided ray, which holds only part of a soft surface's opacity
     min_guided_opacity: float = 0.2
     min_guess_opacity: float = 0.05  # a first render with this much opacity places the next step's samples
+    min_points: int = 12  # with fewer points in the solve the controller holds still (δu = 0)
     recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
@@ -305,6 +306,11 @@ class JacobianController:
         used = np.asarray(visible, bool) & hit & np.isfinite(error).all(-1)
         self._judge_last_step(np.asarray(targets, np.float64), used, error)
         damped = replace(p, damping=p.damping * self.damping_scale)
+        # Too few points leave δu barely determined (fewer equations than commands, or nearly): hold
+        # still rather than act on them; a loop whose tracker lost the robot must not drive the joints
+        # to their limits.
+        if used.sum() < p.min_points:
+            used = np.zeros_like(used)
         du = solve(J[used], error[used], u, damped) if used.any() else np.zeros(len(u))
         if used.any():
             predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)

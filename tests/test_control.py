@@ -106,13 +106,25 @@ def test_rays_that_show_nothing_are_rendered_again_only_every_few_steps(monkeypa
 
     monkeypatch.setattr(control, "surface_jacobians", spy)
     points = np.array([[x, y] for x in (3.0, 28.0) for y in (4.0, 12.0, 20.0)])  # left three hit, right three miss
-    controller = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(), ControlParams(recheck_every=4))
+    controller = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(),
+                                    ControlParams(recheck_every=4, min_points=3))
     for _ in range(9):
         result = controller.step(None, points, points + 1.0, np.ones(len(points), bool), np.zeros(3))
         assert result.used.tolist() == [True] * 3 + [False] * 3
     skips = np.array(skips)
     assert not skips[0].any() and not skips[:, :3].any()  # the first look renders all; hits are never skipped
     assert (skips[1:, 3:] == False).sum(0).tolist() == [2, 2, 2]  # noqa: E712 (each miss: once in 4 steps)
+
+
+def test_too_few_points_hold_the_robot_still() -> None:
+    points = np.array([[3.0, y] for y in (4.0, 8.0, 12.0, 16.0, 20.0)])  # five points on the wall
+    targets, visible, u = points + 1.0, np.ones(len(points), bool), np.zeros(3)
+    enough = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(), ControlParams(min_points=5))
+    result = enough.step(None, points, targets, visible, u)
+    assert result.used.all() and np.abs(result.du).max() > 1e-3
+    too_few = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(), ControlParams(min_points=6))
+    result = too_few.step(None, points, targets, visible, u)
+    assert not result.used.any() and np.all(result.du == 0)
 
 
 def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
