@@ -48,17 +48,13 @@ class EvalOptions:
 
 # --- error measures (one rendered image) -------------------------------------------------------
 
-def depth_error_mm(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray, far: float) -> float:
-    """Mean |predicted - reference| in mm over ``where`` pixels with a valid reference (NaN if none)."""
+def depth_error_mm(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray, far: float,
+                   statistic=np.mean) -> float:
+    """Mean (or ``statistic``, e.g. np.median) |predicted - reference| in mm over ``where`` pixels
+    with a valid reference (NaN if none). The mean is carried by a few silhouette and
+    self-occlusion pixels, the median by the rest."""
     valid = where & (reference > 0) & (reference <= far)
-    return float(np.abs(predicted - reference)[valid].mean() * 1000.0) if valid.any() else float("nan")
-
-
-def depth_median_error_mm(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray, far: float) -> float:
-    """Median |predicted - reference| in mm over the same pixels as :func:`depth_error_mm`: the
-    mean is carried by a few silhouette and self-occlusion pixels, the median by the rest."""
-    valid = where & (reference > 0) & (reference <= far)
-    return float(np.median(np.abs(predicted - reference)[valid]) * 1000.0) if valid.any() else float("nan")
+    return float(statistic(np.abs(predicted - reference)[valid]) * 1000.0) if valid.any() else float("nan")
 
 
 def flow_error_px(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray) -> float:
@@ -260,8 +256,8 @@ class Evaluator:
                         for pixels, where in (("all", everywhere), ("robot", robot[j])):
                             if d is not None:
                                 v[f"depth_{depth_ref}_{pixels}_mm"] = depth_error_mm(d, depth_image, where, far)
-                                v[f"depth_{depth_ref}_{pixels}_median_mm"] = depth_median_error_mm(
-                                    d, depth_image, where, far)
+                                v[f"depth_{depth_ref}_{pixels}_median_mm"] = depth_error_mm(d, depth_image, where,
+                                                                                           far, np.median)
                             error = flow_error_px(f, flow_image, where)
                             v[f"flow_{flow_ref}_{pixels}_px"] = error
                             v[f"flow_{flow_ref}_{pixels}_capture_px"] = error / s
