@@ -28,6 +28,9 @@ def control_options(func):
         click.option("--fixed-damping", is_flag=True,
                      help="Keep the damping fixed instead of growing it after steps that fall short of the "
                           "error reduction they predicted (the NJF controller's trust region)."),
+        click.option("--min-points", type=click.IntRange(min=0), default=0,
+                     help="Hold still while fewer points than this take part in the solve (0: never). Stops a "
+                          "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
         click.option("--out", type=click.Path(path_type=Path, file_okay=False),
@@ -40,8 +43,8 @@ def control_options(func):
     return func
 
 
-def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, max_step, out, quiet,
-         as_json, scenarios, controllers):
+def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step, out,
+         quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -50,7 +53,8 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
             click.echo(f"{scenario} {name}: {summary['steps']} steps, final marker error "
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
-    params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping)
+    params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
+                           min_points=min_points)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress)

@@ -57,7 +57,7 @@ class ControlParams:
     # ... and in the depth window of a guided ray, which holds only part of a soft surface's opacity
     min_guided_opacity: float = 0.2
     min_guess_opacity: float = 0.05  # a first render with this much opacity places the next step's samples
-    min_points: int = 12  # with fewer points in the solve the controller holds still (δu = 0)
+    min_points: int = 0  # with fewer points in the solve the controller holds still (δu = 0); 0: never
     recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
