@@ -209,6 +209,12 @@ def surface_jacobians(query: Query, K, world_from_camera, pixels, near: float, f
 
 # --- the controller over a trained model ---------------------------------------------------------
 
+def _per_point(state: np.ndarray | None, n: int, fill) -> np.ndarray:
+    """A per-point state kept from the last step, or ``fill`` for every point when there is none or
+    the points are not the same ones (their number changed)."""
+    return state if state is not None and len(state) == n else np.full(n, fill)
+
+
 @dataclass
 class StepResult:
     du: np.ndarray                 # (n,) normalised command change
@@ -272,21 +278,19 @@ class JacobianController:
         timings["encode"] = time.perf_counter() - start
         start = time.perf_counter()
         n = len(points)
-        guess = self.depth_guess if self.depth_guess is not None and len(self.depth_guess) == n else None
+        previous = _per_point(self.depth_guess, n, np.nan)  # NaN: no guess, render coarse-to-fine
+        confirmed = _per_point(self.confirmed, n, False)
         # A ray that showed nothing (a point that left the robot, or never was on it) costs a full
         # coarse-to-fine render for nothing: it is looked at again only every few steps, staggered
         # over the points so each step renders a share of them.
-        empty = self.empty if self.empty is not None and len(self.empty) == n else np.zeros(n, bool)
+        empty = _per_point(self.empty, n, False)
         skip = empty & ((np.arange(n) + self._steps) % max(p.recheck_every, 1) != 0)
         self._steps += 1
         surface, J3, depth, opacity = surface_jacobians(
             self.model.field.bind(encoding), self._K_t, self._pose_t, points, self.model.near,
-            self.model.far, depth_guess=guess, coarse=self.model.coarse, fine=self.model.fine,
+            self.model.far, depth_guess=previous, coarse=self.model.coarse, fine=self.model.fine,
             guided=p.guided_samples, guide_width_m=p.guide_width_m, box=self.model.box, skip=skip,
             n_commands=len(u))
-        previous = guess if guess is not None else np.full(len(points), np.nan)
-        confirmed = self.confirmed if self.confirmed is not None and len(self.confirmed) == len(points) \
-            else np.zeros(len(points), bool)
         # A guided ray holds only part of a soft surface's opacity, so it counts with less; but only for a
         # point whose ray once rendered a full hit.
         hit = opacity.numpy() >= np.where(confirmed & np.isfinite(previous), p.min_guided_opacity, p.min_opacity)
