@@ -19,6 +19,7 @@ from njf_cli.main import main
 from njf_data.dataset import Dataset
 from njf_data.motion.evaluate import tapvid_counts, tapvid_metrics
 from njf_data.motion.storage import FLOW_PX_PER_UNIT, Tracks, read_flow, write_flow
+from njf_data.motion.tracking import sample_flow
 from njf_data.stages import read_record
 from njf_data.validate import validate_dataset
 
@@ -177,3 +178,16 @@ def test_killed_extract_flow_resumes_to_the_same_bytes(tmp_path: Path, capsys) -
     code, out, _ = njf(capsys, "extract-flow", root, "--method", "farneback", "--json")
     assert code == 0
     assert _outputs(root) == whole
+
+
+def test_flow_is_sampled_at_more_points_than_opencv_takes_in_one_row() -> None:
+    # cv2.remap refuses maps of 32767 columns or more; a 3-pixel grid on a 640x480 frame has ~34,000 points.
+    ys, xs = np.mgrid[0:48, 0:64].astype(np.float32)
+    flow = np.stack([0.5 * xs, -0.25 * ys + 1.0], axis=-1)  # bilinear sampling of a linear field is exact
+    rng = np.random.default_rng(0)
+    points = rng.uniform([0, 0], [63, 47], size=(40_000, 2)).astype(np.float32)
+    sampled = sample_flow(flow, points)
+    expected = np.stack([0.5 * points[:, 0], -0.25 * points[:, 1] + 1.0], axis=-1)
+    assert sampled.shape == (40_000, 2)
+    np.testing.assert_allclose(sampled, expected, atol=1e-2)  # remap interpolates in fixed point (1/32 px)
+    assert sample_flow(flow, np.zeros((0, 2), np.float32)).shape == (0, 2)

@@ -66,9 +66,20 @@ def sample_queries(mask: np.ndarray, params: TrackParams, rng: np.random.Generat
 
 def sample_flow(flow: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Bilinear flow (N, 2) at sub-pixel points (N, 2) from flow (H, W, 2)."""
-    map_x = points[:, 0].reshape(1, -1).astype(np.float32)
-    map_y = points[:, 1].reshape(1, -1).astype(np.float32)
-    return cv2.remap(flow, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+    # OpenCV's remap takes maps of fewer than 32767 columns: the points go in rows of at most this many.
+    n = len(points)
+    if n == 0:
+        return np.zeros((0, 2), np.float32)
+    columns = min(n, _REMAP_COLUMNS)
+    padded = np.zeros((-(-n // columns) * columns, 2), np.float32)
+    padded[:n] = points
+    map_x = padded[:, 0].reshape(-1, columns)
+    map_y = padded[:, 1].reshape(-1, columns)
+    sampled = cv2.remap(flow, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return sampled.reshape(-1, 2)[:n]
+
+
+_REMAP_COLUMNS = 4096
 
 
 def _step(source: np.ndarray, target: np.ndarray, points: np.ndarray, predicted: np.ndarray, levels: int,
