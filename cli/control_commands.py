@@ -33,6 +33,9 @@ def control_options(func):
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
+        click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.0,
+                     help="Rate of the online Broyden correction of the model's 2D Jacobians from the motion "
+                          "observed (0: off, the paper's controller)."),
         click.option("--out", type=click.Path(path_type=Path, file_okay=False),
                      help="Folder for the metrics JSON, plots and contact sheet (default: RUN/control)."),
         click.option("--quiet", is_flag=True, help="No progress output."),
@@ -43,8 +46,8 @@ def control_options(func):
     return func
 
 
-def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step, out,
-         quiet, as_json, scenarios, controllers):
+def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step,
+         correction, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -54,7 +57,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
-                           min_points=min_points)
+                           min_points=min_points, correction=correction)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress)

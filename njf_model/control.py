@@ -21,6 +21,14 @@ achieved more than three quarters, and starts again from ``damping`` at each new
 Where the learnt Jacobian is wrong (a joint the camera barely sees), steps along it stop paying
 off and get damped, instead of walking that joint away while the loop waits at a step.
 
+With ``correction`` > 0 the model's Jacobians are also corrected online from the motion the
+points actually made (2D targets only): each point keeps a residual R_i (2 x n), used as
+J_i + R_i, and after every step  R_i <- R_i + α (Δs_i - (J_i + R_i) Δu) Δuᵀ / (Δuᵀ Δu),  Broyden's
+rank-one update (as the baseline, :mod:`njf_model.broyden`) with the model's Jacobian as the
+prior instead of an exploration. Where the field is wrong about a joint (it cannot see one well,
+or the task leaves the training distribution) the loop learns the difference instead of
+pushing the same wrong way step after step.
+
 Rendering: the first step samples every ray coarse-to-fine over [near, far]; later steps sample
 only ``guided_samples`` depths within ``guide_width_m`` of the depth the same point had at the
 previous step (tracked points stay on the surface), which is what makes the loop fast. The
@@ -61,6 +69,7 @@ class ControlParams:
     recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
+    correction: float = 0.0  # rate of the online Broyden correction of the model's 2D Jacobians (0: off)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -242,10 +251,26 @@ class JacobianController:
         self._steps = 0
         self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
         self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
+        self.residual: np.ndarray | None = None  # (N, 2, n) online correction of the 2D Jacobians
+        self._last_motion: tuple | None = None  # (points, used, J used, du) of the last step, for it
 
     def reset(self) -> None:
         self.depth_guess, self.confirmed, self.empty, self._steps = None, None, None, 0
         self.damping_scale, self._last_step = 1.0, None
+        self.residual, self._last_motion = None, None
+
+    def _correct(self, points: np.ndarray, visible: np.ndarray) -> None:
+        """Broyden's update of the residuals from the motion the last step's δu made."""
+        last, self._last_motion = self._last_motion, None
+        if last is None or self.residual is None:
+            return
+        before, used, J, du = last
+        norm2 = float(du @ du)
+        rows = used & np.asarray(visible, bool)
+        if norm2 < 1e-8 or not rows.any() or len(before) != len(points):
+            return
+        miss = (points[rows] - before[rows]) - J[rows] @ du
+        self.residual[rows] += self.params.correction * miss[:, :, None] * du[None, None, :] / norm2
 
     def _judge_last_step(self, targets: np.ndarray, used: np.ndarray, error: np.ndarray) -> None:
         """Trust-region bookkeeping: how much of its predicted error reduction the last step achieved."""
@@ -303,6 +328,11 @@ class JacobianController:
         if targets.shape[-1] == 2:
             J = projection_jacobians(surface, J3, self._K_t, self._pose_t).numpy().astype(np.float64)
             error = np.asarray(targets, np.float64) - points
+            if p.correction > 0:
+                if self.residual is None or len(self.residual) != n:  # new points: nothing learnt about them
+                    self.residual, self._last_motion = np.zeros((n, 2, len(u))), None
+                self._correct(np.asarray(points, np.float64), visible)
+                J = J + self.residual
         else:
             J, error = J3.numpy().astype(np.float64), np.asarray(targets, np.float64) - surface.numpy()
         timings["render"] = time.perf_counter() - start
@@ -319,5 +349,7 @@ class JacobianController:
         if used.any():
             predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)
             self._last_step = (np.array(targets, np.float64), used, np.where(used[:, None], error, 0.0), predicted)
+            if p.correction > 0 and targets.shape[-1] == 2:
+                self._last_motion = (np.array(points, np.float64), used, J, du.copy())
         timings["solve"] = time.perf_counter() - start
         return StepResult(du, used, error, surface.numpy(), timings)

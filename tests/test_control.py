@@ -127,6 +127,28 @@ def test_too_few_points_hold_the_robot_still() -> None:
     assert not result.used.any() and np.all(result.du == 0)
 
 
+def test_the_online_correction_learns_a_joint_the_model_has_backwards(rendered) -> None:
+    pixels, surface, J3 = rendered
+    model_J = projection_jacobians(surface, J3, K, POSE).numpy().astype(np.float64)  # (9, 2, 3) px per unit
+    plant = model_J.copy()
+    plant[:, :, 1] *= -1.0  # the robot moves the other way along channel 1 than the field says
+    goal_u = np.array([0.2, 0.3, -0.1])
+    targets = pixels + plant @ goal_u
+    wall = SimpleNamespace(near=0.5, far=1.5, coarse=64, fine=16, box=None, encode=lambda *args: None,
+                           field=SimpleNamespace(bind=lambda encoding: wall_query))
+
+    def final_error(correction: float) -> float:
+        controller = JacobianController(wall, K.numpy(), POSE.numpy(), ControlParams(correction=correction))
+        u = np.zeros(3)
+        for _ in range(40):
+            points = pixels + plant @ u
+            u = np.clip(u + controller.step(None, points, targets, np.ones(len(pixels), bool), u).du, -1, 1)
+        return float(np.abs(u - goal_u).max())
+
+    assert final_error(0.5) < 0.01
+    assert final_error(0.0) > 0.1  # without it the loop pushes channel 1 the wrong way
+
+
 def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
     rng = np.random.default_rng(0)
     A = rng.normal(size=(10, 2, 4))
