@@ -36,6 +36,9 @@ def control_options(func):
         click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.0,
                      help="Rate of the online Broyden correction of the model's 2D Jacobians from the motion "
                           "observed (0: off, the paper's controller)."),
+        click.option("--tracking", type=click.Choice(["lk", "oracle"]), default="lk",
+                     help="lk: the loop's tracker; oracle: the sim's true point positions (measures the "
+                          "controller apart from the tracker; sim only, never a deployable setting)."),
         click.option("--out", type=click.Path(path_type=Path, file_okay=False),
                      help="Folder for the metrics JSON, plots and contact sheet (default: RUN/control)."),
         click.option("--quiet", is_flag=True, help="No progress output."),
@@ -47,7 +50,7 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step,
-         correction, out, quiet, as_json, scenarios, controllers):
+         correction, tracking, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -60,7 +63,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                            min_points=min_points, correction=correction)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
-                                 progress=progress)
+                                 progress=progress, tracking=tracking)
     paths = write_pictures(document, pictures, out or run / "control")
     return document, paths
 
@@ -69,7 +72,7 @@ def _table(document: dict) -> Table:
     table = Table(title=f"{document['task']} on {document['robot']} from {document['camera']} "
                         f"(checkpoint {document['checkpoint_step']})")
     for column in ("scenario", "controller", "final marker mm", "tip mm", "fingertips mm", "joints deg",
-                   "command err", "steps", "stop", "ref steps", "Hz"):
+                   "command err", "steps", "stop", "ref steps", "rms px (true)", "Hz"):
         table.add_column(column)
     for scenario, entry in document["scenarios"].items():
         for name, r in (("njf", entry), ("broyden", entry.get("baseline"))):
@@ -79,9 +82,17 @@ def _table(document: dict) -> Table:
             table.add_row(scenario, name, f"{r['final_marker_error_mm']:.2f}", f"{r['final_tip_error_mm']:.2f}",
                           "-" if tips is None else f"{tips:.2f}", "-" if joints is None else f"{joints:.2f}",
                           f"{r.get('final_command_error', float('nan')):.3f}", str(r["steps"]), r["stop_reason"],
-                          f"{r['reference_steps_done']}/{r['reference_steps']}",
+                          f"{r['reference_steps_done']}/{r['reference_steps']}", _rms(r),
                           "-" if r["loop_hz"] is None else f"{r['loop_hz']:.1f}")
     return table
+
+
+def _rms(r: dict) -> str:
+    """The loop's own final RMS distance to the targets, and in brackets the true one (sim truth)."""
+    seen, true = r.get("final_rms_px"), r.get("final_true_rms_px")
+    if seen is None:
+        return "-"
+    return f"{seen:.2f}" + ("" if true is None else f" ({true:.2f})")
 
 
 @click.command("control")

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
@@ -206,13 +206,75 @@ class Reference:
     joints: np.ndarray             # (K, n) raw (evaluation only)
     commands: np.ndarray           # (K, n) normalised
     world_points: np.ndarray | None = None  # (N, K, 3) for 3D targets
+    truth: PointTruth | None = None  # the sim's truth about the points (evaluation, the oracle tracker)
+
+
+TRUTH_SCALE = 4  # the truth about tracked points is read at this many times the model's resolution
+
+
+@dataclass
+class PointTruth:
+    """What the sim knows about the reference points: in every reference frame, the robot body
+    each point's pixel shows and where on that body it lies. The controllers never see it; it
+    measures the tracker against the truth and stands in for it as the oracle tracker."""
+
+    bodies: np.ndarray             # (K, N) robot body index per reference frame, -1: not on the robot
+    body_points: np.ndarray        # (K, N, 3) the point in its body's frame (m)
+    poses: np.ndarray              # (K, B, 4, 4) world_from_body of every robot body in each reference frame
+
+    @classmethod
+    def lift(cls, tracks: np.ndarray, depths: list, segmentations: list, poses: list, camera) -> PointTruth:
+        """From the reference frames' clean depth and body segmentation (at ``camera``'s resolution,
+        TRUTH_SCALE times the model's) and the tracks (N, K, 2) in model pixels."""
+        bodies, body_points = [], []
+        for k, (depth, segmentation, pose) in enumerate(zip(depths, segmentations, poses)):
+            pixels = (tracks[:, k] + 0.5) * TRUTH_SCALE - 0.5
+            col = np.clip(np.round(pixels[:, 0]).astype(int), 0, camera.width - 1)
+            row = np.clip(np.round(pixels[:, 1]).astype(int), 0, camera.height - 1)
+            body = np.where(depth[row, col] > 0, segmentation[row, col], -1)
+            z = depth[row, col].astype(np.float64)
+            rays = np.stack([(pixels[:, 0] - camera.K[0, 2]) / camera.K[0, 0], (pixels[:, 1] - camera.K[1, 2]) / camera.K[1, 1],
+                             np.ones(len(z))], 1)
+            world = (rays * z[:, None]) @ camera.world_from_camera[:3, :3].T + camera.world_from_camera[:3, 3]
+            body_from_world = np.linalg.inv(pose[np.maximum(body, 0)])
+            bodies.append(body)
+            body_points.append(np.einsum("nij,nj->ni", body_from_world[:, :3, :3], world) + body_from_world[:, :3, 3])
+        return cls(np.stack(bodies), np.stack(body_points), np.stack(poses))
+
+    def project(self, k: int, poses: np.ndarray, camera) -> np.ndarray:
+        """(N, 2) model pixels of reference frame k's body points with the bodies at ``poses`` (B, 4, 4)."""
+        pose = poses[np.maximum(self.bodies[k], 0)]
+        world = np.einsum("nij,nj->ni", pose[:, :3, :3], self.body_points[k]) + pose[:, :3, 3]
+        return camera.project(world)[0]
+
+    def locate(self, k: int, world: SimWorld, model_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (N, 2) model px, seen (N,)) of reference frame k's body points in the live
+        frame: seen while on the robot, in view and not hidden behind anything (clean depth)."""
+        camera = world.camera.scaled(*model_size)
+        fine = world.camera.scaled(model_size[0] * TRUTH_SCALE, model_size[1] * TRUTH_SCALE)
+        _, poses = world.robot.body_poses()
+        positions = self.project(k, poses, camera)
+        pose = poses[np.maximum(self.bodies[k], 0)]
+        z = world.camera.project(np.einsum("nij,nj->ni", pose[:, :3, :3], self.body_points[k]) + pose[:, :3, 3])[1]
+        depth = world.renderer.render(world.robot.data, fine, rgb=False, depth=True).depth
+        pixels = np.round((positions + 0.5) * TRUTH_SCALE - 0.5).astype(int)
+        inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < fine.width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < fine.height)
+        rendered = np.where(inside, depth[np.clip(pixels[:, 1], 0, fine.height - 1), np.clip(pixels[:, 0], 0, fine.width - 1)], 0)
+        seen = (self.bodies[k] >= 0) & inside & (rendered > 0) & (np.abs(rendered - z) < OCCLUSION_M)
+        return positions, seen
+
+
+OCCLUSION_M = 0.01  # a body point this much behind the rendered surface is hidden
 
 
 def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int = 3,
-                   min_motion_px: float = 1.0, seed: int = 0) -> Reference:
-    """Execute the task's commands in the sim, film them, and track points through the video."""
+                   min_motion_px: float = 1.0, seed: int = 0, truth: bool = False) -> Reference:
+    """Execute the task's commands in the sim, film them, and track points through the video.
+    ``truth``: also record the sim's truth about the points (:class:`PointTruth`)."""
     world.robot = SimRobot(world.scene, seed=seed + 1000)  # the "teleoperation" session
     frames, images, markers, joints = [], [], [], []
+    fine = world.camera.scaled(views.model_size[0] * TRUTH_SCALE, views.model_size[1] * TRUTH_SCALE)
+    depths, segmentations, poses = [], [], []
     for u in task.commands:
         world.send(u)
         world.robot.settle(max_time=3.0)
@@ -221,6 +283,11 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
         images.append(views.input_image(rgb))
         markers.append(world.markers.positions(world.robot))
         joints.append(world.robot.joint_positions())
+        if truth:
+            clean = world.renderer.render(world.robot.data, fine, rgb=False, depth=True, segmentation=True)
+            depths.append(clean.depth)
+            segmentations.append(clean.segmentation)
+            poses.append(world.robot.body_poses()[1])
     frames = np.stack(frames)
     h, w = frames.shape[1:]
     ys, xs = np.mgrid[spacing_px // 2:h:spacing_px, spacing_px // 2:w:spacing_px]
@@ -234,9 +301,26 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
     if keep.size == 0:
         raise NjfError(f"task {task.name}: nothing moves in the reference video of camera {world.camera.id}")
     keep = np.random.default_rng(seed).permutation(keep)[:task.points]
-    return Reference(frames, np.stack(images), views.to_model(tracks.positions[keep]), np.stack(markers),
-                     np.stack(joints),
-                     task.commands.copy())
+    positions = views.to_model(tracks.positions[keep])
+    point_truth = PointTruth.lift(positions, depths, segmentations, poses, fine) if truth else None
+    return Reference(frames, np.stack(images), positions, np.stack(markers), np.stack(joints), task.commands.copy(),
+                     truth=point_truth)
+
+
+def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Reference:
+    """The reference for the oracle tracker: its points that lie on the robot in the first frame,
+    their tracks the true paths of those body points through the reference video."""
+    truth = reference.truth
+    on = truth.bodies[0] >= 0
+    if not on.any():
+        raise NjfError("no reference point lies on the robot in the first frame: nothing for the oracle to track")
+    frames = len(reference.commands)
+    first = PointTruth(np.repeat(truth.bodies[:1, on], frames, axis=0),
+                       np.repeat(truth.body_points[:1, on], frames, axis=0), truth.poses)
+    camera = world.camera.scaled(*views.model_size)
+    tracks = np.stack([first.project(k, truth.poses[k], camera) for k in range(frames)], axis=1)
+    return replace(reference, tracks=tracks, truth=first,
+                   world_points=None if reference.world_points is None else reference.world_points[on])
 
 
 # Pyramidal Lucas-Kanade on the reference points only: a window per point instead of two dense
@@ -281,10 +365,24 @@ class LoopResult:
     snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
 
 
+TRACKERS = ("lk", "oracle")
+
+
 def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, controller: str, *, model=None,
              K=None, world_from_camera=None, params: ControlParams = ControlParams(),
-             broyden: BroydenParams = BroydenParams(), seed: int = 0, snapshots: int = 8) -> LoopResult:
-    """Run one controller ("njf" or "broyden") on the task; the robot starts at rest (u = 0)."""
+             broyden: BroydenParams = BroydenParams(), seed: int = 0, snapshots: int = 8,
+             tracking: str = "lk") -> LoopResult:
+    """Run one controller ("njf" or "broyden") on the task; the robot starts at rest (u = 0).
+
+    ``tracking``: "lk" finds the points in each frame (:func:`locate`); "oracle" takes their true
+    positions from the sim (a reference from :func:`oracle_reference`), which measures the
+    controller apart from the tracker. With the truth recorded (``make_reference(truth=True)``)
+    each step also logs how far the tracker is from it (``tracking_error_px``: median over the
+    points it sees that lie on the robot) and the true RMS distance still to go (``true_rms_px``)."""
+    if tracking not in TRACKERS:
+        raise NjfError(f"unknown tracking {tracking!r}; choose one of {', '.join(TRACKERS)}")
+    if tracking == "oracle" and reference.truth is None:
+        raise NjfError("the oracle tracker needs the reference's truth: make_reference(..., truth=True)")
     world.robot = SimRobot(world.scene, seed=seed)
     world.robot.settle(max_time=3.0)
     u = np.zeros(len(world.low))
@@ -297,14 +395,18 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         step, rgb = result.steps, world.frame()
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
-        points, visible = locate(reference, k, live_gray, views)
+        if tracking == "oracle":
+            points, visible = reference.truth.locate(k, world, views.model_size)
+        else:
+            points, visible = locate(reference, k, live_gray, views)
         t_track = time.perf_counter() - start
         targets = reference.tracks[:, k]
         rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
         markers = world.markers.positions(world.robot)
         result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),
                              "marker_error_mm": _marker_error_mm(markers, reference.markers[k]),
-                             "goal_error_mm": _marker_error_mm(markers, reference.markers[-1])})
+                             "goal_error_mm": _marker_error_mm(markers, reference.markers[-1])}
+                            | _against_truth(reference, k, world, views, points, visible))
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
         done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.mean() >= MIN_VISIBLE
@@ -344,6 +446,19 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     result.final_command = u.copy()
     result.timings_ms = {name: float(np.median(v) * 1e3) if v else None for name, v in times.items()}
     return result
+
+
+def _against_truth(reference: Reference, k: int, world: SimWorld, views: Views, points: np.ndarray,
+                   visible: np.ndarray) -> dict:
+    """The tracker's error and the true distance to go at this step, from the sim's truth (none: {})."""
+    if reference.truth is None:
+        return {}
+    truth, seen = reference.truth.locate(k, world, views.model_size)
+    judged = visible & (reference.truth.bodies[k] >= 0)
+    error = np.linalg.norm(points - truth, axis=1)
+    to_go = np.sum((reference.tracks[:, k] - truth)[seen] ** 2, axis=1)
+    return {"tracking_error_px": float(np.median(error[judged])) if judged.any() else None,
+            "true_rms_px": float(np.sqrt(to_go.mean())) if seen.any() else None}
 
 
 def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:

@@ -22,7 +22,8 @@ import torch
 
 from njf_data.dataset import Dataset
 from njf_data.jsonio import validate
-from njf_model.closed_loop import SimWorld, Views, lift_reference, load_task, make_reference, model_camera, run_loop
+from njf_model.closed_loop import (SimWorld, Views, lift_reference, load_task, make_reference, model_camera,
+                                   oracle_reference, run_loop)
 from njf_model.control import ControlParams
 from njf_model.inference import TrainedModel
 
@@ -47,13 +48,27 @@ def _summary(result, reference, world) -> dict:
             "reference_steps_done": result.reference_steps_done, "reference_steps": len(reference.commands),
             "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
             "distance_to_goal": [{k: t[k] for k in ("step", "reference_step", "rms_px", "marker_error_mm",
-                                                    "goal_error_mm")} for t in result.trace]}
+                                                    "goal_error_mm", "tracking_error_px", "true_rms_px") if k in t}
+                                 for t in result.trace]} | _tracking_summary(result.trace)
+
+
+def _tracking_summary(trace: list) -> dict:
+    """The tracker against the sim's truth: its median error over the steps, and at the end with the
+    true RMS distance still to go (what the loop's own rms_px reads as done)."""
+    errors = [t["tracking_error_px"] for t in trace if t.get("tracking_error_px") is not None]
+    last = trace[-1] if trace else {}
+    return {"tracking_error_px": float(np.median(errors)) if errors else None,
+            "final_tracking_error_px": last.get("tracking_error_px"), "final_true_rms_px": last.get("true_rms_px"),
+            "final_rms_px": last.get("rms_px")}
 
 
 def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean",), controllers=("njf", "broyden"),
             params: ControlParams = ControlParams(), max_steps: int | None = None, targets: str | None = None,
-            track_scale: float = 2.5, seed: int = 0, threads: int = 1, progress=None) -> tuple[dict, dict]:
-    """Run the task's closed loop per scenario and controller; (metrics document, pictures' data)."""
+            track_scale: float = 2.5, seed: int = 0, threads: int = 1, progress=None,
+            tracking: str = "lk") -> tuple[dict, dict]:
+    """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
+    ``tracking="oracle"`` gives both controllers the sim's true point positions instead of the
+    tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker."""
     torch.set_num_threads(threads)  # one: on a busy 2-core machine two threads are 3-6x slower (docs/control.md)
     model = TrainedModel.load(run)
     dataset_root = Path(dataset or model.meta["dataset"])
@@ -67,7 +82,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))), model.input_resolution)
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
-                "track_resolution": list(views.track_size), "params": params.to_json(),
+                "track_resolution": list(views.track_size), "tracking": tracking, "params": params.to_json(),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
@@ -77,7 +92,9 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     # reference_robot_options); each loop runs with its scenario and the task's robot options.
     filmed = SimWorld.for_task(task, *rig, "clean", seed, reference=True)
     try:
-        reference = make_reference(filmed, task, views, seed=seed)
+        reference = make_reference(filmed, task, views, seed=seed, truth=True)
+        if tracking == "oracle":
+            reference = oracle_reference(reference, filmed, views)
         K, pose = model_camera(filmed, model, dataset_root)  # the rig does not depend on options or scenario
         if task.targets == "3d":
             lift_reference(reference, model, K, pose)
@@ -90,7 +107,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
             for name in controllers:
                 started = time.perf_counter()
                 results[name] = run_loop(world, reference, task, views, name, model=model, K=K,
-                                         world_from_camera=pose, params=params, seed=seed)
+                                         world_from_camera=pose, params=params, seed=seed, tracking=tracking)
                 runs[name] = _summary(results[name], reference, world) | {"points": len(reference.tracks),
                                                                           "wall_s": time.perf_counter() - started}
                 if progress:

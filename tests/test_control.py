@@ -231,9 +231,26 @@ def test_closed_loop_on_the_finger_reduces_the_distance_to_goal(finger_run, tmp_
     assert njf_run["steps"] >= 1 and njf_run["points"] > 0
     assert goal[-1] < 0.7 * goal[0], f"distance to goal went from {goal[0]:.1f} to {goal[-1]:.1f} mm"
     assert document["baseline"]["steps"] >= 1  # the Broyden baseline ran on the same task
+    # The sim's truth about the points: at rest the robot is in the reference's first pose, so the
+    # true distance to the first targets is small (a convention slip in lifting would make it large).
+    first = njf_run["distance_to_goal"][0]
+    assert first["true_rms_px"] < 0.5 and njf_run["tracking_error_px"] >= 0
     paths = write_pictures(document, pictures, tmp_path / "out")
     assert json.loads(paths["metrics"].read_text())["task"] == "reach"
     assert paths["plot_clean"].stat().st_size > 0 and paths["sheet_clean"].stat().st_size > 0
+
+
+def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path) -> None:
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    document, _ = control(run, str(write_task(tmp_path, max_steps=4)), dataset=dataset, tracking="oracle")
+    assert document["tracking"] == "oracle"
+    for result in (document["scenarios"]["clean"], document["baseline"]):
+        assert result["tracking_error_px"] == 0.0
+        assert result["final_true_rms_px"] == pytest.approx(result["final_rms_px"])
+    goal = [t["goal_error_mm"] for t in document["baseline"]["distance_to_goal"]]
+    assert goal[-1] < goal[0]  # Broyden on exact positions moves the finger towards the goal
 
 
 def test_an_unreachable_target_stops_at_the_step_limit_with_a_report(finger_run, tmp_path: Path, capsys) -> None:
