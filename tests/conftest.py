@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
-import numpy as np
-import pytest
-from hypothesis import settings
+# Headless MuJoCo for every test file, whichever imports mujoco first (test_robots.py alone used
+# to pick GLFW and fail without a display).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 # Tests assert behaviour, never timing (speed lives in benchmarks/): no per-example deadline, which
 # a loaded 2-core machine would otherwise turn into spurious failures.
