@@ -241,21 +241,22 @@ class PointTruth:
             body_points.append(np.einsum("nij,nj->ni", body_from_world[:, :3, :3], world) + body_from_world[:, :3, 3])
         return cls(np.stack(bodies), np.stack(body_points), np.stack(poses))
 
-    def project(self, k: int, poses: np.ndarray, camera) -> np.ndarray:
-        """(N, 2) model pixels of reference frame k's body points with the bodies at ``poses`` (B, 4, 4)."""
+    def world_points(self, k: int, poses: np.ndarray) -> np.ndarray:
+        """(N, 3) world positions of reference frame k's body points with the bodies at ``poses`` (B, 4, 4)."""
         pose = poses[np.maximum(self.bodies[k], 0)]
-        world = np.einsum("nij,nj->ni", pose[:, :3, :3], self.body_points[k]) + pose[:, :3, 3]
-        return camera.project(world)[0]
+        return np.einsum("nij,nj->ni", pose[:, :3, :3], self.body_points[k]) + pose[:, :3, 3]
+
+    def project(self, k: int, poses: np.ndarray, camera) -> np.ndarray:
+        """(N, 2) pixels of ``camera`` of reference frame k's body points with the bodies at ``poses``."""
+        return camera.project(self.world_points(k, poses))[0]
 
     def locate(self, k: int, world: SimWorld, model_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """(positions (N, 2) model px, seen (N,)) of reference frame k's body points in the live
         frame: seen while on the robot, in view and not hidden behind anything (clean depth)."""
         camera = world.camera.scaled(*model_size)
         fine = world.camera.scaled(model_size[0] * TRUTH_SCALE, model_size[1] * TRUTH_SCALE)
-        _, poses = world.robot.body_poses()
-        positions = self.project(k, poses, camera)
-        pose = poses[np.maximum(self.bodies[k], 0)]
-        z = world.camera.project(np.einsum("nij,nj->ni", pose[:, :3, :3], self.body_points[k]) + pose[:, :3, 3])[1]
+        points = self.world_points(k, world.robot.body_poses()[1])
+        positions, z = camera.project(points)
         depth = world.renderer.render(world.robot.data, fine, rgb=False, depth=True).depth
         pixels = np.round((positions + 0.5) * TRUTH_SCALE - 0.5).astype(int)
         inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < fine.width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < fine.height)
