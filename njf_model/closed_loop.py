@@ -41,6 +41,7 @@ from njf_data.motion.flow import dis_estimator, gray  # noqa: E402
 from njf_data.motion.tracking import TrackParams, track_points  # noqa: E402
 from njf_data.shards.resample import resize_rgb, scale_intrinsics  # noqa: E402
 from njf_data.sim import Markers, SimRenderer, SimRobot, load_scene, make_rig  # noqa: E402
+from njf_data.sim.scene import MAX_RENDER_SIZE  # noqa: E402
 from njf_model.broyden import BroydenController, BroydenParams  # noqa: E402
 from njf_model.control import ControlParams, JacobianController, surface_jacobians  # noqa: E402
 
@@ -209,7 +210,14 @@ class Reference:
     truth: PointTruth | None = None  # the sim's truth about the points (evaluation, the oracle tracker)
 
 
-TRUTH_SCALE = 4  # the truth about tracked points is read at this many times the model's resolution
+TRUTH_SCALE = 4  # the truth about tracked points is read at up to this many times the model's resolution
+
+
+def truth_camera(world: SimWorld, model_size: tuple[int, int]):
+    """(camera, scale): the control camera at the largest whole multiple of the model's resolution,
+    up to TRUTH_SCALE, that the sim can render."""
+    scale = max(1, min(TRUTH_SCALE, MAX_RENDER_SIZE[0] // model_size[0], MAX_RENDER_SIZE[1] // model_size[1]))
+    return world.camera.scaled(model_size[0] * scale, model_size[1] * scale), scale
 
 
 @dataclass
@@ -221,14 +229,16 @@ class PointTruth:
     bodies: np.ndarray             # (K, N) robot body index per reference frame, -1: not on the robot
     body_points: np.ndarray        # (K, N, 3) the point in its body's frame (m)
     poses: np.ndarray              # (K, B, 4, 4) world_from_body of every robot body in each reference frame
+    scale: int                     # the truth's resolution over the model's (truth_camera)
 
     @classmethod
-    def lift(cls, tracks: np.ndarray, depths: list, segmentations: list, poses: list, camera) -> PointTruth:
+    def lift(cls, tracks: np.ndarray, depths: list, segmentations: list, poses: list, camera,
+             scale: int) -> PointTruth:
         """From the reference frames' clean depth and body segmentation (at ``camera``'s resolution,
-        TRUTH_SCALE times the model's) and the tracks (N, K, 2) in model pixels."""
+        ``scale`` times the model's) and the tracks (N, K, 2) in model pixels."""
         bodies, body_points = [], []
         for k, (depth, segmentation, pose) in enumerate(zip(depths, segmentations, poses)):
-            pixels = (tracks[:, k] + 0.5) * TRUTH_SCALE - 0.5
+            pixels = (tracks[:, k] + 0.5) * scale - 0.5
             col = np.clip(np.round(pixels[:, 0]).astype(int), 0, camera.width - 1)
             row = np.clip(np.round(pixels[:, 1]).astype(int), 0, camera.height - 1)
             body = np.where(depth[row, col] > 0, segmentation[row, col], -1)
@@ -239,7 +249,7 @@ class PointTruth:
             body_from_world = np.linalg.inv(pose[np.maximum(body, 0)])
             bodies.append(body)
             body_points.append(np.einsum("nij,nj->ni", body_from_world[:, :3, :3], world) + body_from_world[:, :3, 3])
-        return cls(np.stack(bodies), np.stack(body_points), np.stack(poses))
+        return cls(np.stack(bodies), np.stack(body_points), np.stack(poses), scale)
 
     def world_points(self, k: int, poses: np.ndarray) -> np.ndarray:
         """(N, 3) world positions of reference frame k's body points with the bodies at ``poses`` (B, 4, 4)."""
@@ -254,11 +264,11 @@ class PointTruth:
         """(positions (N, 2) model px, seen (N,)) of reference frame k's body points in the live
         frame: seen while on the robot, in view and not hidden behind anything (clean depth)."""
         camera = world.camera.scaled(*model_size)
-        fine = world.camera.scaled(model_size[0] * TRUTH_SCALE, model_size[1] * TRUTH_SCALE)
+        fine, scale = truth_camera(world, model_size)
         points = self.world_points(k, world.robot.body_poses()[1])
         positions, z = camera.project(points)
         depth = world.renderer.render(world.robot.data, fine, rgb=False, depth=True).depth
-        pixels = np.round((positions + 0.5) * TRUTH_SCALE - 0.5).astype(int)
+        pixels = np.round((positions + 0.5) * scale - 0.5).astype(int)
         inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < fine.width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < fine.height)
         rendered = np.where(inside, depth[np.clip(pixels[:, 1], 0, fine.height - 1), np.clip(pixels[:, 0], 0, fine.width - 1)], 0)
         seen = (self.bodies[k] >= 0) & inside & (rendered > 0) & (np.abs(rendered - z) < OCCLUSION_M)
@@ -274,7 +284,7 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
     ``truth``: also record the sim's truth about the points (:class:`PointTruth`)."""
     world.robot = SimRobot(world.scene, seed=seed + 1000)  # the "teleoperation" session
     frames, images, markers, joints = [], [], [], []
-    fine = world.camera.scaled(views.model_size[0] * TRUTH_SCALE, views.model_size[1] * TRUTH_SCALE)
+    fine, scale = truth_camera(world, views.model_size)
     depths, segmentations, poses = [], [], []
     for u in task.commands:
         world.send(u)
@@ -303,7 +313,7 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
         raise NjfError(f"task {task.name}: nothing moves in the reference video of camera {world.camera.id}")
     keep = np.random.default_rng(seed).permutation(keep)[:task.points]
     positions = views.to_model(tracks.positions[keep])
-    point_truth = PointTruth.lift(positions, depths, segmentations, poses, fine) if truth else None
+    point_truth = PointTruth.lift(positions, depths, segmentations, poses, fine, scale) if truth else None
     return Reference(frames, np.stack(images), positions, np.stack(markers), np.stack(joints), task.commands.copy(),
                      truth=point_truth)
 
@@ -317,7 +327,7 @@ def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Ref
         raise NjfError("no reference point lies on the robot in the first frame: nothing for the oracle to track")
     frames = len(reference.commands)
     first = PointTruth(np.repeat(truth.bodies[:1, on], frames, axis=0),
-                       np.repeat(truth.body_points[:1, on], frames, axis=0), truth.poses)
+                       np.repeat(truth.body_points[:1, on], frames, axis=0), truth.poses, truth.scale)
     camera = world.camera.scaled(*views.model_size)
     tracks = np.stack([first.project(k, truth.poses[k], camera) for k in range(frames)], axis=1)
     return replace(reference, tracks=tracks, truth=first,

@@ -253,6 +253,16 @@ def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path)
     assert goal[-1] < goal[0]  # Broyden on exact positions moves the finger towards the goal
 
 
+def test_the_truth_is_read_at_a_resolution_the_sim_can_render() -> None:
+    from njf_model.closed_loop import truth_camera
+    from njf_data.sim.scene import MAX_RENDER_SIZE
+
+    world = SimpleNamespace(camera=SimpleNamespace(scaled=lambda width, height: (width, height)))
+    assert truth_camera(world, (128, 96)) == ((512, 384), 4)
+    size, scale = truth_camera(world, (800, 600))  # 4x would be 3200 x 2400
+    assert scale >= 1 and size[0] <= MAX_RENDER_SIZE[0] and size[1] <= MAX_RENDER_SIZE[1]
+
+
 def test_an_unreachable_target_stops_at_the_step_limit_with_a_report(finger_run, tmp_path: Path, capsys) -> None:
     dataset, run = finger_run
     task = write_task(tmp_path, name="never", final_px=0.0, max_steps=3)  # no error is below 0 px
