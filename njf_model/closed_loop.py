@@ -232,23 +232,30 @@ class PointTruth:
     scale: int                     # the truth's resolution over the model's (truth_camera)
 
     @classmethod
-    def lift(cls, tracks: np.ndarray, depths: list, segmentations: list, poses: list, camera,
-             scale: int) -> PointTruth:
-        """From the reference frames' clean depth and body segmentation (at ``camera``'s resolution,
-        ``scale`` times the model's) and the tracks (N, K, 2) in model pixels."""
-        bodies, body_points = [], []
-        for k, (depth, segmentation, pose) in enumerate(zip(depths, segmentations, poses)):
+    def lift(cls, tracks: np.ndarray, world: SimWorld, states: list, model_size: tuple[int, int]) -> PointTruth:
+        """From the tracks (N, K, 2, model pixels) and the robot's joint positions in each reference
+        frame (``states``, qpos): each frame is posed again and its clean depth and body
+        segmentation rendered (truth_camera) one at a time, so no frame is held in memory."""
+        camera, scale = truth_camera(world, model_size)
+        data = world.robot.data
+        bodies, body_points, poses = [], [], []
+        for k, qpos in enumerate(states):
+            data.qpos[:] = qpos
+            mujoco.mj_forward(world.scene.model, data)
+            clean = world.renderer.render(data, camera, rgb=False, depth=True, segmentation=True)
+            pose = world.robot.body_poses()[1]
             pixels = (tracks[:, k] + 0.5) * scale - 0.5
             col = np.clip(np.round(pixels[:, 0]).astype(int), 0, camera.width - 1)
             row = np.clip(np.round(pixels[:, 1]).astype(int), 0, camera.height - 1)
-            body = np.where(depth[row, col] > 0, segmentation[row, col], -1)
-            z = depth[row, col].astype(np.float64)
-            rays = np.stack([(pixels[:, 0] - camera.K[0, 2]) / camera.K[0, 0], (pixels[:, 1] - camera.K[1, 2]) / camera.K[1, 1],
-                             np.ones(len(z))], 1)
-            world = (rays * z[:, None]) @ camera.world_from_camera[:3, :3].T + camera.world_from_camera[:3, 3]
+            z = clean.depth[row, col].astype(np.float64)
+            body = np.where(z > 0, clean.segmentation[row, col], -1)
+            rays = np.stack([(pixels[:, 0] - camera.K[0, 2]) / camera.K[0, 0],
+                             (pixels[:, 1] - camera.K[1, 2]) / camera.K[1, 1], np.ones(len(z))], 1)
+            points = (rays * z[:, None]) @ camera.world_from_camera[:3, :3].T + camera.world_from_camera[:3, 3]
             body_from_world = np.linalg.inv(pose[np.maximum(body, 0)])
             bodies.append(body)
-            body_points.append(np.einsum("nij,nj->ni", body_from_world[:, :3, :3], world) + body_from_world[:, :3, 3])
+            body_points.append(np.einsum("nij,nj->ni", body_from_world[:, :3, :3], points) + body_from_world[:, :3, 3])
+            poses.append(pose)
         return cls(np.stack(bodies), np.stack(body_points), np.stack(poses), scale)
 
     def world_points(self, k: int, poses: np.ndarray) -> np.ndarray:
@@ -284,8 +291,7 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
     ``truth``: also record the sim's truth about the points (:class:`PointTruth`)."""
     world.robot = SimRobot(world.scene, seed=seed + 1000)  # the "teleoperation" session
     frames, images, markers, joints = [], [], [], []
-    fine, scale = truth_camera(world, views.model_size)
-    depths, segmentations, poses = [], [], []
+    states = []  # the robot's joint positions per frame, for the truth
     for u in task.commands:
         world.send(u)
         world.robot.settle(max_time=3.0)
@@ -294,11 +300,7 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
         images.append(views.input_image(rgb))
         markers.append(world.markers.positions(world.robot))
         joints.append(world.robot.joint_positions())
-        if truth:
-            clean = world.renderer.render(world.robot.data, fine, rgb=False, depth=True, segmentation=True)
-            depths.append(clean.depth)
-            segmentations.append(clean.segmentation)
-            poses.append(world.robot.body_poses()[1])
+        states.append(world.robot.data.qpos.copy())
     frames = np.stack(frames)
     h, w = frames.shape[1:]
     ys, xs = np.mgrid[spacing_px // 2:h:spacing_px, spacing_px // 2:w:spacing_px]
@@ -313,7 +315,7 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
         raise NjfError(f"task {task.name}: nothing moves in the reference video of camera {world.camera.id}")
     keep = np.random.default_rng(seed).permutation(keep)[:task.points]
     positions = views.to_model(tracks.positions[keep])
-    point_truth = PointTruth.lift(positions, depths, segmentations, poses, fine, scale) if truth else None
+    point_truth = PointTruth.lift(positions, world, states, views.model_size) if truth else None
     return Reference(frames, np.stack(images), positions, np.stack(markers), np.stack(joints), task.commands.copy(),
                      truth=point_truth)
 
