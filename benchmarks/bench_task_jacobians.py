@@ -1,0 +1,102 @@
+"""The model's 2D Jacobians of a task's tracked points against the sim's, along the task's reference.
+
+    python benchmarks/bench_task_jacobians.py RUN --task NAME [--steps 0,20,42] [--epsilon 0.05]
+
+For each chosen reference step: the sim robot is commanded to that step's command and settles; the
+reference's points that lie on the robot (the sim's truth, `njf_model.closed_loop.PointTruth`)
+are placed where they truly are; the model encodes the control camera's frame and renders their
+2D Jacobians (as the controller does); the sim's are central finite differences of the same
+points' true positions under ±epsilon per channel. Prints, per step and channel, the cosine
+between the two (over the points the model sees) and the ratio of their sizes, as JSON naming
+the machine. Evaluation only: a diagnosis of where the learnt Jacobian misleads the controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
+
+from njf_data.dataset import Dataset  # noqa: E402
+from njf_data.sim import SimRobot  # noqa: E402
+from njf_model.closed_loop import SimWorld, Views, load_task, make_reference, model_camera, oracle_reference  # noqa: E402
+from njf_model.control import projection_jacobians, surface_jacobians  # noqa: E402
+from njf_model.inference import TrainedModel  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--steps", help="Comma-separated reference steps [default: five spread over the task].")
+    parser.add_argument("--epsilon", type=float, default=0.05, help="Finite-difference step, normalised units.")
+    parser.add_argument("--track-scale", type=float, default=2.5)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    model = TrainedModel.load(args.run)
+    dataset = Path(model.meta["dataset"])
+    manifest = Dataset.open(dataset).manifest
+    task = load_task(args.task, manifest.robot.name)
+    capture = manifest.cameras[0]
+    size = tuple(model.resolution)
+    views = Views(size, (round(size[0] * args.track_scale), round(size[1] * args.track_scale)), model.input_resolution)
+    world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
+                              capture.height, "clean", 0, reference=True)
+    reference = oracle_reference(make_reference(world, task, views, truth=True), world, views)
+    K, pose = model_camera(world, model, dataset)
+    K_t, pose_t = torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(pose, dtype=torch.float32)
+    count = len(task.commands)
+    steps = [int(s) for s in args.steps.split(",")] if args.steps else \
+        sorted(set(np.linspace(0, count - 1, 5).round().astype(int).tolist()))
+    world.robot = SimRobot(world.scene, seed=0)
+
+    def true_positions():
+        return reference.truth.locate(0, world, size)
+
+    rows = []
+    for k in steps:
+        u = task.commands[k].copy()
+        world.send(u)
+        world.robot.settle(max_time=3.0)
+        points, seen = true_positions()
+        encoding = model.encode(views.input_image(world.frame()), K, pose)
+        surface, J3, _, opacity = surface_jacobians(model.field.bind(encoding), K_t, pose_t, points, model.near,
+                                                    model.far, coarse=model.coarse, fine=model.fine, box=model.box)
+        learnt = projection_jacobians(surface, J3, K_t, pose_t).numpy().astype(np.float64)
+        used = seen & (opacity.numpy() >= 0.5)
+        channels = []
+        for c in range(len(u)):
+            moved = []
+            for sign in (1.0, -1.0):
+                v = u.copy()
+                v[c] = np.clip(v[c] + sign * args.epsilon, -1.0, 1.0)
+                world.send(v)
+                world.robot.settle(max_time=3.0)
+                moved.append((true_positions()[0], v[c]))
+            true = (moved[0][0] - moved[1][0]) / (moved[0][1] - moved[1][1])  # (N, 2) px per unit
+            a, b = learnt[used, :, c].ravel(), true[used].ravel()
+            norm_a, norm_b = np.linalg.norm(a), np.linalg.norm(b)
+            channels.append({"channel": manifest.robot.commands[c].name,
+                             "cosine": float(a @ b / (norm_a * norm_b)) if norm_a > 0 and norm_b > 0 else None,
+                             "size_ratio": float(norm_a / norm_b) if norm_b > 0 else None,
+                             "true_px_per_unit": float(norm_b / np.sqrt(max(used.sum(), 1)))})
+        world.send(u)
+        world.robot.settle(max_time=3.0)
+        rows.append({"reference_step": k, "points": int(used.sum()), "channels": channels})
+    world.close()
+    print(json.dumps({"benchmark": "task_jacobians", "machine": machine(),
+                      "command": "python benchmarks/bench_task_jacobians.py " + " ".join(sys.argv[1:]),
+                      "run": str(args.run), "checkpoint_step": model.step, "task": task.name, "camera": task.camera,
+                      "epsilon": args.epsilon, "steps": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
