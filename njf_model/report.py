@@ -285,11 +285,16 @@ def control_section(out: Path, commands: dict, tasks: tuple[str, ...]) -> str:
                 rows.append([scenario, name, _verdict(r["final_marker_error_mm"], "control_mm", 2),
                              _fmt(r["final_tip_error_mm"], 2), str(r["steps"]), _e(r["stop_reason"]),
                              f"{r['reference_steps_done']}/{r['reference_steps']}",
+                             f"{_fmt(r.get('final_rms_px'), 2)} / {_fmt(r.get('final_true_rms_px'), 2)}",
                              _verdict(r["loop_hz"], "loop_hz", 1) if r["loop_hz"] else "–</td><td></td><td>"])
         parts.append(f"<h3>{_e(task)} on {_e(document['robot'])} from {_e(document['camera'])} "
                      f"(checkpoint {document['checkpoint_step']})</h3>")
         parts.append(_table(["scenario", "controller", "final marker error mm", "target", "", "tip mm", "steps",
-                             "stop", "reference steps", "loop Hz", "target", ""], rows, raw=True))
+                             "stop", "reference steps", "end rms px: read / true", "loop Hz", "target", ""], rows,
+                            raw=True))
+        parts.append("<p>'read' is the RMS distance of the tracked points to their last targets as the loop's "
+                     "tracker measured it; 'true' is the same from the sim's truth about the points: where the "
+                     "two differ, the tracker let the loop stop early (docs/control.md).</p>")
         parts.append(_command(commands.get(f"control-{task}", "")))
         for scenario in document["scenarios"]:
             parts.append(_image(out / "control" / f"control-{task}-{scenario}.png", f"{task} {scenario}"))

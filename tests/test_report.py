@@ -74,7 +74,8 @@ def make_demo_folder(out: Path) -> None:
     for name, colour in (("jacobian", (40, 40, 200)), ("motion", (40, 160, 40)), ("depth", (200, 120, 40))):
         _png(out / "visualize" / f"{name}.png", colour)
     run = {"final_marker_error_mm": 2.5, "final_tip_error_mm": 3.0, "steps": 20, "stop_reason": "reached",
-           "reference_steps_done": 13, "reference_steps": 13, "loop_hz": 7.0}
+           "reference_steps_done": 13, "reference_steps": 13, "loop_hz": 7.0, "final_rms_px": 0.21,
+           "final_true_rms_px": 1.87}
     (out / "control").mkdir()
     (out / "control" / "control-poses.json").write_text(json.dumps({
         "robot": "finger", "camera": "cam00", "checkpoint_step": 400,
@@ -100,6 +101,7 @@ def test_the_page_has_every_section_with_commands_and_targets(report) -> None:
                     "Depth and flow on held-out data", "Jacobian field pictures",
                     "Closed-loop control from one camera"):
         assert f"<h2>{heading}</h2>" in page
+    assert "0.21 / 1.87" in page  # the loop's own end distance beside the true one
     assert "njf calibrate " in page and "njf eval-calibration " in page and "njf eval-motion " in page
     assert "njf eval-depth-flow " in page and "njf eval-control " in page and "njf visualize " in page
     assert "≤ 5 (issue 7)" in page and "≥ 0.9 (issue 5)" in page and "≤ 3 (issue 9)" in page
