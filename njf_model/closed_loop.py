@@ -247,11 +247,9 @@ class PointTruth:
             pixels = (tracks[:, k] + 0.5) * scale - 0.5
             col = np.clip(np.round(pixels[:, 0]).astype(int), 0, camera.width - 1)
             row = np.clip(np.round(pixels[:, 1]).astype(int), 0, camera.height - 1)
-            z = clean.depth[row, col].astype(np.float64)
+            z = clean.depth[row, col]
             body = np.where(z > 0, clean.segmentation[row, col], -1)
-            rays = np.stack([(pixels[:, 0] - camera.K[0, 2]) / camera.K[0, 0],
-                             (pixels[:, 1] - camera.K[1, 2]) / camera.K[1, 1], np.ones(len(z))], 1)
-            points = (rays * z[:, None]) @ camera.world_from_camera[:3, :3].T + camera.world_from_camera[:3, 3]
+            points = camera.lift(pixels, z)
             body_from_world = np.linalg.inv(pose[np.maximum(body, 0)])
             bodies.append(body)
             body_points.append(np.einsum("nij,nj->ni", body_from_world[:, :3, :3], points) + body_from_world[:, :3, 3])

@@ -159,6 +159,16 @@ def test_projection_of_a_known_point_matches_the_render(user_arm):
             assert abs(frame.depth[v, u] - (z - BEACON_RADIUS)) < 5e-4  # z-depth, not ray length
 
 
+def test_lifting_pixels_with_their_depth_inverts_the_projection():
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]
+    pose[:3, 3] = [0.1, -0.4, 0.9]
+    camera = Camera("cam", 64, 48, np.array([[50.0, 0, 31.5], [0, 52.0, 23.5], [0, 0, 1]]), pose)
+    points = np.random.default_rng(0).uniform(-0.2, 0.2, (20, 3))
+    pixels, z = camera.project(points)
+    np.testing.assert_allclose(camera.lift(pixels, z), points, atol=1e-12)
+
+
 def test_rendering_is_deterministic(poppy):
     def capture():
         robot = SimRobot(poppy, seed=7)

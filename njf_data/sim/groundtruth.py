@@ -120,10 +120,7 @@ def robot_flow(camera: Camera, depth_t: np.ndarray, segmentation_t: np.ndarray,
     rows, cols = np.nonzero(robot)
     if rows.size == 0:
         return RobotFlow(flow, robot, occluded)
-    z = depth_t[rows, cols].astype(np.float64)
-    K = camera.K
-    points_camera = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    points_world = points_camera @ camera.world_from_camera[:3, :3].T + camera.world_from_camera[:3, 3]
+    points_world = camera.lift(np.stack([cols, rows], axis=1), depth_t[rows, cols])
     # Each point moves rigidly with its body: world_from_body_t1 @ inv(world_from_body_t).
     motion = world_from_body_t1 @ np.linalg.inv(world_from_body_t)  # (B, 4, 4)
     per_point = motion[segmentation_t[rows, cols]]

@@ -44,6 +44,13 @@ class Camera:
         pixels = normalised * np.array([self.K[0, 0], self.K[1, 1]]) + self.K[:2, 2]
         return pixels, z
 
+    def lift(self, pixels: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) at z-depths (N,) along the optical axis -> world points (N, 3); project's inverse."""
+        z = np.asarray(z, np.float64)
+        points = np.stack([(pixels[:, 0] - self.K[0, 2]) / self.K[0, 0] * z,
+                           (pixels[:, 1] - self.K[1, 2]) / self.K[1, 1] * z, z], axis=1)
+        return points @ self.world_from_camera[:3, :3].T + self.world_from_camera[:3, 3]
+
     def scaled(self, width: int, height: int) -> "Camera":
         """The same camera at another resolution (K scaled exactly, pixel centres kept)."""
         sx, sy = width / self.width, height / self.height
