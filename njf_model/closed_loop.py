@@ -404,12 +404,11 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     snap_at = set(np.linspace(0, task.max_steps, snapshots).astype(int).tolist())
     while True:
         step, rgb = result.steps, world.frame()
+        # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
+        truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
-        if tracking == "oracle":
-            points, visible = reference.truth.locate(k, world, views.model_size)
-        else:
-            points, visible = locate(reference, k, live_gray, views)
+        points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views)
         t_track = time.perf_counter() - start
         targets = reference.tracks[:, k]
         rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
@@ -417,7 +416,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),
                              "marker_error_mm": _marker_error_mm(markers, reference.markers[k]),
                              "goal_error_mm": _marker_error_mm(markers, reference.markers[-1])}
-                            | _against_truth(reference, k, world, views, points, visible))
+                            | _against_truth(reference, k, truth, points, visible))
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
         done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.mean() >= MIN_VISIBLE
@@ -459,12 +458,13 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     return result
 
 
-def _against_truth(reference: Reference, k: int, world: SimWorld, views: Views, points: np.ndarray,
+def _against_truth(reference: Reference, k: int, located: tuple | None, points: np.ndarray,
                    visible: np.ndarray) -> dict:
-    """The tracker's error and the true distance to go at this step, from the sim's truth (none: {})."""
-    if reference.truth is None:
+    """The tracker's error and the true distance to go at this step, from the sim's truth
+    (``located``: PointTruth.locate's answer; none: {})."""
+    if located is None:
         return {}
-    truth, seen = reference.truth.locate(k, world, views.model_size)
+    truth, seen = located
     judged = visible & (reference.truth.bodies[k] >= 0)
     error = np.linalg.norm(points - truth, axis=1)
     to_go = np.sum((reference.tracks[:, k] - truth)[seen] ** 2, axis=1)
