@@ -53,6 +53,7 @@ class TrainConfig:
     input_view_fraction: float = 0.5  # share of samples whose target view is the input view itself
     rgb_weight: float = 1.0
     depth_weight: float = 1.0
+    depth_loss: str = "squared"  # rendered depth against measured: "squared" (the paper's L2) or "absolute"
     flow_weight: float = 0.1
     empty_weight: float = 1.0  # opacity of rays whose measured surface lies beyond the robot box
     input_depth_weight: float = 1.0  # the encoder's depth estimate against the input view's measured depth

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from njf_data.errors import NjfError
 from njf_model.render import RenderOutputs
 from njf_model.shapes import Bool, Float, Tensor
 
@@ -31,9 +32,18 @@ class LossWeights:
     flow: float = 0.1  # per pixel^2
     input_depth: float = 1.0  # per 10 cm of absolute error
     empty: float = 1.0  # per unit of opacity rendered by rays that should see nothing
+    depth_loss: str = "squared"  # how a rendered depth error counts: "squared" (the paper's L2) or "absolute"
+
+    def __post_init__(self):
+        if self.depth_loss not in DEPTH_LOSSES:
+            raise NjfError(f"depth_loss={self.depth_loss!r} is not one of {', '.join(DEPTH_LOSSES)}")
 
 
 DEPTH_UNIT_M = 0.1
+# An absolute error is the robust choice where the measured depth has outliers: a depth camera's
+# silhouette pixels often carry a depth between the robot and what lies behind it, and a squared
+# error pulls the rendered edge towards them.
+DEPTH_LOSSES = ("squared", "absolute")
 
 
 def _masked_mean(values: Tensor, valid: Tensor) -> Tensor:
@@ -49,7 +59,9 @@ def rendering_losses(outputs: RenderOutputs, targets: RayTargets, weights: LossW
     hits = torch.ones_like(targets.depth, dtype=torch.bool) if targets.empty is None else ~targets.empty
     rgb = _masked_mean(((outputs.rgb - targets.rgb) ** 2).sum(-1), hits)
     empty = torch.zeros(()) if targets.empty is None else _masked_mean(outputs.opacity, targets.empty)
-    depth = _masked_mean(((outputs.depth - targets.depth) / DEPTH_UNIT_M) ** 2, targets.depth_valid)
+    depth_error = (outputs.depth - targets.depth) / DEPTH_UNIT_M
+    depth_error = depth_error ** 2 if weights.depth_loss == "squared" else depth_error.abs()
+    depth = _masked_mean(depth_error, targets.depth_valid)
     if outputs.flow is None:
         flow = torch.zeros(())
     else:

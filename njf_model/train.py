@@ -212,7 +212,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     torch.manual_seed(config.seed)
     field = NeuralJacobianField(field_config)
     step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight,
-                                                     config.input_depth_weight, config.empty_weight))
+                                                     config.input_depth_weight, config.empty_weight,
+                                                     config.depth_loss))
     model = torch.nn.parallel.DistributedDataParallel(step_module) if world > 1 else step_module
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     start, epoch, position = 0, 0, 0

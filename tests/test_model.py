@@ -195,6 +195,28 @@ def test_an_unknown_jacobian_form_is_refused(shards: Path, tmp_path: Path, capsy
     assert not (tmp_path / "bad").exists()
 
 
+def test_an_unknown_depth_loss_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "depth_loss=huber",
+               "--quiet") == 1
+    assert "depth_loss='huber' is not one of squared, absolute" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_the_depth_loss_is_squared_or_absolute_in_units_of_ten_centimetres() -> None:
+    from njf_model.losses import LossWeights, RayTargets, rendering_losses
+    from njf_model.render import RenderOutputs
+
+    rendered = torch.tensor([[1.0, 1.2, 0.7]])  # m; errors 0, +0.2, -0.3 against 1.0; the third is invalid
+    outputs = RenderOutputs(rgb=torch.zeros(1, 3, 3), depth=rendered, opacity=torch.ones(1, 3), flow=None,
+                            surface=torch.zeros(1, 3, 3), jacobian=torch.zeros(1, 3, 3, 2))
+    targets = RayTargets(rgb=torch.zeros(1, 3, 3), depth=torch.ones(1, 3), depth_valid=torch.tensor([[True, True, False]]),
+                         flow=torch.zeros(1, 3, 2), flow_valid=torch.zeros(1, 3, dtype=torch.bool))
+    squared = rendering_losses(outputs, targets, LossWeights())["depth"]
+    absolute = rendering_losses(outputs, targets, LossWeights(depth_loss="absolute"))["depth"]
+    assert squared.item() == pytest.approx((0.0 + 2.0 ** 2) / 2)
+    assert absolute.item() == pytest.approx((0.0 + 2.0) / 2)
+
+
 def test_nan_loss_stops_with_a_clear_message(shards: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     import njf_model.train as train_module
 
