@@ -32,7 +32,7 @@ def _ratios(ctx, param, value: str | None):
 @click.option("--split", type=click.Choice(["test", "train"]), default="test", help="Which split to evaluate.")
 @click.option("--views", type=click.Choice(["all", "input"]), default="all",
               help="Render each input view into every camera, or only into itself.")
-@click.option("--max-samples", type=click.IntRange(min=1), help="Evaluate only the first N samples of the split.")
+@click.option("--max-samples", type=click.IntRange(min=1), help="Evaluate N samples spread evenly over the split.")
 @click.option("--step", "checkpoint_step", type=click.IntRange(min=1),
               help="Evaluate the checkpoint saved at this step (default: the latest).")
 @click.option("--occlusion-sweep", is_flag=True, help="Also measure depth error vs black-patch mask ratio "

@@ -157,10 +157,19 @@ def training_means(folder: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluation_samples(folder: Path, split: str, max_samples: int | None) -> list[TrainingTuple]:
+    """The split's samples, or ``max_samples`` of them spread evenly over it (in stored order, so from
+    every episode) rather than its first few: consecutive steps of one episode are nearly the same
+    poses, and three of them judged a model on one configuration of the robot."""
+    dataset = ShardDataset(folder, split, as_tensors=False)
+    total = len(dataset)
+    if max_samples is None or max_samples >= total:
+        return list(dataset)
+    wanted = set(np.linspace(0, total - 1, max_samples).round().astype(int).tolist())
     samples = []
-    for sample in ShardDataset(folder, split, as_tensors=False):
-        samples.append(sample)
-        if max_samples is not None and len(samples) >= max_samples:
+    for n, sample in enumerate(dataset):
+        if n in wanted:
+            samples.append(sample)
+        if len(samples) == len(wanted):
             break
     return samples
 

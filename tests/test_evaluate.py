@@ -13,7 +13,7 @@ from conftest import njf, tiny_finger_shards
 from njf_data.jsonio import validate
 from njf_data.shards import ShardIndex
 from njf_data.shards import resample
-from njf_model.evaluate import EvalOptions, black_patches, evaluate
+from njf_model.evaluate import EvalOptions, black_patches, evaluate, evaluation_samples
 from njf_model.evaluate_report import write_report
 from njf_model.inference import TrainedModel, image_pixels
 from njf_model.visualize import LEGEND_HEIGHT, panel_scale
@@ -42,6 +42,13 @@ def _truth(root: Path, episode: str, step: int) -> dict:
     return {"depth": [resample.resize_depth(d, SIZE) for d in obs["depth"]],
             "robot": [resample.resize_nearest(s >= 0, SIZE) for s in obs["segmentation"]],
             "flow": [resample.resize_flow(f, SIZE) for f in flow], "capture_depth": obs["depth"]}
+
+
+def test_a_sample_limit_spreads_the_samples_over_the_split(run: Path) -> None:
+    folder = Path(json.loads((run / "model.json").read_text())["dataset"]) / "shards"
+    everything = [(s.episode, s.step) for s in evaluation_samples(folder, "test", None)]
+    picked = [(s.episode, s.step) for s in evaluation_samples(folder, "test", 2)]
+    assert len(everything) >= 3 and picked == [everything[0], everything[-1]]
 
 
 def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys) -> None:
