@@ -53,7 +53,7 @@ class TrainConfig:
     input_view_fraction: float = 0.5  # share of samples whose target view is the input view itself
     rgb_weight: float = 1.0
     depth_weight: float = 1.0
-    depth_loss: str = "squared"  # rendered depth against measured: "squared" (the paper's L2) or "absolute"
+    depth_loss: str = "absolute"  # rendered depth against measured: "absolute", or "squared" (the paper's L2)
     flow_weight: float = 0.1
     empty_weight: float = 1.0  # opacity of rays whose measured surface lies beyond the robot box
     input_depth_weight: float = 1.0  # the encoder's depth estimate against the input view's measured depth
@@ -66,6 +66,10 @@ class TrainConfig:
     seed: int = 0
     threads: int | None = None  # torch intra-op threads; None: torch's default
     model: ModelConfig = field(default_factory=ModelConfig)
+
+
+# What a run saved before a training setting existed was trained with: its config lacks these keys.
+TRAINING_BEFORE_SETTINGS_EXISTED = {"depth_loss": "squared"}
 
 
 def _convert(raw: Any, type_name: str, dotted: str) -> Any:

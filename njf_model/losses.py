@@ -32,7 +32,7 @@ class LossWeights:
     flow: float = 0.1  # per pixel^2
     input_depth: float = 1.0  # per 10 cm of absolute error
     empty: float = 1.0  # per unit of opacity rendered by rays that should see nothing
-    depth_loss: str = "squared"  # how a rendered depth error counts: "squared" (the paper's L2) or "absolute"
+    depth_loss: str = "absolute"  # how a rendered depth error counts: "absolute", or "squared" (the paper's L2)
 
     def __post_init__(self):
         if self.depth_loss not in DEPTH_LOSSES:
@@ -42,7 +42,9 @@ class LossWeights:
 DEPTH_UNIT_M = 0.1
 # An absolute error is the robust choice where the measured depth has outliers: a depth camera's
 # silhouette pixels often carry a depth between the robot and what lies behind it, and a squared
-# error pulls the rendered edge towards them.
+# error pulls the rendered edge towards them (on poppy the captured depth is 4.6 mm mean but 0.6 mm
+# median from the truth on robot pixels; the absolute error cut held-out depth error by a fifth to a
+# third at equal steps, docs/benchmarks.md).
 DEPTH_LOSSES = ("squared", "absolute")
 
 

@@ -34,7 +34,7 @@ from njf_data.shards import ShardDataset, ShardIndex
 from njf_data.stages import dataset_status
 from njf_model.batch import StepBatch, collate, make_batch
 from njf_model.bounds import robot_box_from_shards
-from njf_model.config import TrainConfig, from_json, to_json
+from njf_model.config import TRAINING_BEFORE_SETTINGS_EXISTED, TrainConfig, from_json, to_json
 from njf_model.field import BEFORE_SETTINGS_EXISTED, JACOBIAN_FORMS, FieldConfig, NeuralJacobianField
 from njf_model.losses import LossWeights, input_depth_loss, rendering_losses
 from njf_model.render import render_rays
@@ -184,7 +184,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
             raise NjfError(f"{run} has no checkpoint to resume from; start it without --resume")
         checkpoint = torch.load(path, weights_only=False)
         checkpoint["config"]["model"] = {**BEFORE_SETTINGS_EXISTED, **checkpoint["config"].get("model", {})}
-        config = from_json(checkpoint["config"])
+        config = from_json({**TRAINING_BEFORE_SETTINGS_EXISTED, **checkpoint["config"]})
         if checkpoint["n_commands"] != n_commands:
             raise NjfError(f"{run} was trained with {checkpoint['n_commands']} command channels, the shards of "
                            f"{dataset.root} have {n_commands}; resume on the dataset it was trained on")

@@ -188,6 +188,21 @@ def test_runs_from_before_the_surface_jacobian_load_and_resume_as_the_trunk_head
     assert resumed["jacobian"] == "samples" and resumed["feature_skip"] is True
 
 
+def test_runs_from_before_the_depth_loss_setting_resume_with_the_squared_error(shards: Path, tmp_path: Path) -> None:
+    run = tmp_path / "squared"
+    assert njf("train", shards, "--out", run, "--steps", "4", "--until", "2", *TINY, "--set", "depth_loss=squared",
+               "--quiet") == 0
+    path = run / "checkpoints/step-000002.pt"
+    state = torch.load(path, weights_only=False)
+    del state["config"]["depth_loss"]  # what such a run's checkpoint and config looked like
+    torch.save(state, path)
+    saved = json.loads((run / "config.json").read_text())
+    del saved["depth_loss"]
+    (run / "config.json").write_text(json.dumps(saved))
+    assert njf("train", shards, "--out", run, "--resume", "--quiet") == 0
+    assert json.loads((run / "config.json").read_text())["depth_loss"] == "squared"
+
+
 def test_an_unknown_jacobian_form_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
     assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "model.jacobian=dense",
                "--quiet") == 1
@@ -211,7 +226,7 @@ def test_the_depth_loss_is_squared_or_absolute_in_units_of_ten_centimetres() -> 
                             surface=torch.zeros(1, 3, 3), jacobian=torch.zeros(1, 3, 3, 2))
     targets = RayTargets(rgb=torch.zeros(1, 3, 3), depth=torch.ones(1, 3), depth_valid=torch.tensor([[True, True, False]]),
                          flow=torch.zeros(1, 3, 2), flow_valid=torch.zeros(1, 3, dtype=torch.bool))
-    squared = rendering_losses(outputs, targets, LossWeights())["depth"]
+    squared = rendering_losses(outputs, targets, LossWeights(depth_loss="squared"))["depth"]
     absolute = rendering_losses(outputs, targets, LossWeights(depth_loss="absolute"))["depth"]
     assert squared.item() == pytest.approx((0.0 + 2.0 ** 2) / 2)
     assert absolute.item() == pytest.approx((0.0 + 2.0) / 2)
