@@ -1,4 +1,5 @@
-"""Training losses (the paper's L_RGB, L_depth and L_motion): squared errors on sampled rays.
+"""Training losses (the paper's L_RGB, L_depth and L_motion) on sampled rays: squared errors, except
+the depth's, absolute by default (``depth_loss``).
 
 Each term is a mean over the rays where its target is known (valid depth, known flow), so
 the weights keep their meaning whatever the batch holds.
@@ -44,7 +45,7 @@ DEPTH_UNIT_M = 0.1
 # silhouette pixels often carry a depth between the robot and what lies behind it, and a squared
 # error pulls the rendered edge towards them (on poppy the captured depth is 4.6 mm mean but 0.6 mm
 # median from the truth on robot pixels; the absolute error cut held-out depth error by a fifth to a
-# third at equal steps, docs/benchmarks.md).
+# quarter at equal steps, docs/benchmarks.md).
 DEPTH_LOSSES = ("squared", "absolute")
 
 
