@@ -36,11 +36,13 @@ from njf_model.closed_loop import SimWorld, Views, load_task, locate, make_refer
 MOVING_PX = 1.0  # points moving at least this far (model pixels) count for the recovered share
 
 
+DIS = dis_estimator()  # the estimator the reference's own tracks are chained with (make_reference)
+
+
 def dis_tracker(reference, k: int, j: int, views: Views) -> tuple[np.ndarray, np.ndarray]:
     """Reference frame k's points in frame j by DIS flow k -> j (all reported)."""
-    flow = dis_estimator()
     a, b = reference.gray[k], reference.gray[j]
-    field = flow(np.repeat(a[..., None], 3, -1), np.repeat(b[..., None], 3, -1))
+    field = DIS(np.repeat(a[..., None], 3, -1), np.repeat(b[..., None], 3, -1))
     queries = views.to_track(reference.tracks[:, k])
     return views.to_model(queries + sample_flow(field, queries)), np.ones(len(queries), bool)
 
