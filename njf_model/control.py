@@ -69,7 +69,10 @@ class ControlParams:
     recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
-    correction: float = 0.0  # rate of the online Broyden correction of the model's 2D Jacobians (0: off)
+    # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller).
+    # 0.2: on poppy's square and MIT with two trained runs it ended nearer on three of the four task-run
+    # pairs and rescued a run whose Jacobian stalled MIT (docs/control.md, "The online correction").
+    correction: float = 0.2
 
     def __post_init__(self):
         if self.method not in METHODS:

@@ -278,3 +278,15 @@ def test_an_unknown_task_is_one_clear_error(finger_run, capsys) -> None:
     dataset, run = finger_run
     assert njf("control", run, "--task", "juggle", "--dataset", dataset) == 1
     assert "no task 'juggle'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["control", "eval-control"])
+def test_the_command_line_defaults_are_the_controllers(command) -> None:
+    # The CLI spells its defaults out (it imports torch only when it runs); they must not drift
+    # from ControlParams, which the Python API and the demo use.
+    from njf_cli.main import cli
+
+    defaults = {p.name: p.default for p in cli.commands[command].params}
+    params = ControlParams()
+    for name in ("damping", "max_step", "min_points", "correction"):
+        assert defaults[name] == getattr(params, name), name
