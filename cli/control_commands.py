@@ -33,7 +33,7 @@ def control_options(func):
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
-        click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.0, show_default=True,
+        click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.0,
                      help="Rate of the online Broyden correction of the model's 2D Jacobians from the motion "
                           "observed (0: off, the paper's controller)."),
         click.option("--tracking", type=click.Choice(["lk", "oracle"]), default="lk",

@@ -70,8 +70,8 @@ class ControlParams:
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
     # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller).
-    # Off by default: 0.2 helped poppy, whose distal Jacobians are poor, and hurt the finger, whose are
-    # good (docs/control.md, "The online correction on two robots").
+    # Off by default: 0.2 helped poppy, whose distal Jacobians are poor, and hurt the finger
+    # (docs/control.md, "The online correction on two robots").
     correction: float = 0.0
 
     def __post_init__(self):
