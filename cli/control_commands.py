@@ -33,9 +33,13 @@ def control_options(func):
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
-        click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.0,
+        click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.2,
                      help="Rate of the online Broyden correction of the model's 2D Jacobians from the motion "
-                          "observed (0: off, the paper's controller)."),
+                          "observed (0: off, the paper's controller). Used only while it predicts the tracked "
+                          "motion better than the model alone (see --always-correct)."),
+        click.option("--always-correct", is_flag=True, default=False,
+                     help="Use the corrected Jacobians as soon as they are learnt, not only while they "
+                          "predict better than the model's."),
         click.option("--tracking", type=click.Choice(["lk", "oracle"]), default="lk",
                      help="lk: the loop's tracker; oracle: the sim's true point positions (measures the "
                           "controller apart from the tracker; sim only, never a deployable setting)."),
@@ -50,7 +54,7 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step,
-         correction, tracking, out, quiet, as_json, scenarios, controllers):
+         correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -60,7 +64,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
-                           min_points=min_points, correction=correction)
+                           min_points=min_points, correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking)

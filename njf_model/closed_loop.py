@@ -374,6 +374,7 @@ class LoopResult:
     final_joints: np.ndarray | None = None
     final_command: np.ndarray | None = None  # (n,) normalised
     snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
+    corrected_steps: int = 0  # NJF steps whose solve used the online-corrected Jacobians
 
 
 TRACKERS = ("lk", "oracle")
@@ -445,7 +446,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             for name, seconds in out.timings_s.items():
                 times[name].append(seconds)
             times["total"].append(t_track + sum(out.timings_s.values()))
-            du = out.du
+            du, result.corrected_steps = out.du, result.corrected_steps + int(out.corrected)
         times["track"].append(t_track)
         u = np.clip(u + du, -1.0, 1.0)
         world.send(u)

@@ -27,7 +27,11 @@ J_i + R_i, and after every step  R_i <- R_i + α (Δs_i - (J_i + R_i) Δu) Δu�
 rank-one update (as the baseline, :mod:`njf_model.broyden`) with the model's Jacobian as the
 prior instead of an exploration. Where the field is wrong about a joint (it cannot see one well,
 or the task leaves the training distribution) the loop learns the difference instead of
-pushing the same wrong way step after step.
+pushing the same wrong way step after step. Where the field is right, the update learns only the
+tracker's noise, and acting on it makes the loop worse; so with ``gate_correction`` (default) the
+controller keeps, for the model's Jacobians and for the corrected ones, a decaying mean of how far
+the motion each predicted (before the step) was from the motion tracked, and solves with the
+corrected ones only while theirs is the smaller.
 
 Rendering: the first step samples every ray coarse-to-fine over [near, far]; later steps sample
 only ``guided_samples`` depths within ``guide_width_m`` of the depth the same point had at the
@@ -69,10 +73,14 @@ class ControlParams:
     recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
-    # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller).
-    # Off by default: 0.2 helped poppy, whose distal Jacobians are poor, and hurt the finger
-    # (docs/control.md, "The online correction on two robots").
-    correction: float = 0.0
+    # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller),
+    # and its gate: the corrected Jacobians are used only while they have predicted the tracked motion
+    # better than the model's alone. Always on, 0.2 helped poppy, whose distal Jacobians are poor, and
+    # stalled the finger, whose Jacobians need no help; gated, it kept most of the one and all of the other
+    # (docs/control.md, "The gated correction").
+    correction: float = 0.2
+    gate_correction: bool = True   # False: use the corrected Jacobians as soon as they are learnt
+    correction_memory: float = 0.7  # decay per step of the two prediction errors the gate compares
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -234,6 +242,7 @@ class StepResult:
     error: np.ndarray              # (N, d) desired motion (px or m)
     surface: np.ndarray            # (N, 3) rendered surface points, world
     timings_s: dict = field(default_factory=dict)  # encode, render, solve
+    corrected: bool = False        # the solve used the online-corrected Jacobians
 
 
 class JacobianController:
@@ -255,25 +264,44 @@ class JacobianController:
         self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
         self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
         self.residual: np.ndarray | None = None  # (N, 2, n) online correction of the 2D Jacobians
-        self._last_motion: tuple | None = None  # (points, used, J used, du) of the last step, for it
+        self._last_motion: tuple | None = None  # (points, used, model's J, residual, du) of the last step
+        # The gate: decaying mean squared miss (px²) of the motion predicted by the model's Jacobians
+        # alone and by the corrected ones, each predicted before the step was seen.
+        self.miss_model: float | None = None
+        self.miss_corrected: float | None = None
 
     def reset(self) -> None:
         self.depth_guess, self.confirmed, self.empty, self._steps = None, None, None, 0
         self.damping_scale, self._last_step = 1.0, None
         self.residual, self._last_motion = None, None
+        self.miss_model, self.miss_corrected = None, None
 
     def _correct(self, points: np.ndarray, visible: np.ndarray) -> None:
-        """Broyden's update of the residuals from the motion the last step's δu made."""
+        """Broyden's update of the residuals from the motion the last step's δu made, and the gate's
+        record of how well each Jacobian predicted that motion."""
         last, self._last_motion = self._last_motion, None
         if last is None or self.residual is None:
             return
-        before, used, J, du = last
+        before, used, J_model, residual, du = last
         norm2 = float(du @ du)
         rows = used & np.asarray(visible, bool)
         if norm2 < 1e-8 or not rows.any() or len(before) != len(points):
             return
-        miss = (points[rows] - before[rows]) - J[rows] @ du
+        moved = points[rows] - before[rows]
+        miss = moved - (J_model[rows] + residual[rows]) @ du
+        miss_model = moved - J_model[rows] @ du
+        decay = self.params.correction_memory
+        for name, value in (("miss_model", miss_model), ("miss_corrected", miss)):
+            now, kept = float(np.mean(np.sum(value ** 2, -1))), getattr(self, name)
+            setattr(self, name, now if kept is None else decay * kept + (1 - decay) * now)
         self.residual[rows] += self.params.correction * miss[:, :, None] * du[None, None, :] / norm2
+
+    def correction_trusted(self) -> bool:
+        """Whether the solve uses the corrected Jacobians: always once learnt without the gate; with it,
+        only while they have predicted the observed motion better than the model's alone."""
+        if not self.params.gate_correction:
+            return True
+        return self.miss_corrected is not None and self.miss_corrected < self.miss_model
 
     def _judge_last_step(self, targets: np.ndarray, used: np.ndarray, error: np.ndarray) -> None:
         """Trust-region bookkeeping: how much of its predicted error reduction the last step achieved."""
@@ -300,7 +328,7 @@ class JacobianController:
 
     def step(self, image: np.ndarray, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
              u: np.ndarray) -> StepResult:
-        p, timings = self.params, {}
+        p, timings, corrected, J_model = self.params, {}, False, None
         start = time.perf_counter()
         encoding = self.model.encode(image, self.K, self.pose)
         timings["encode"] = time.perf_counter() - start
@@ -335,7 +363,10 @@ class JacobianController:
                 if self.residual is None or len(self.residual) != n:  # new points: nothing learnt about them
                     self.residual, self._last_motion = np.zeros((n, 2, len(u))), None
                 self._correct(np.asarray(points, np.float64), visible)
-                J = J + self.residual
+                J_model = J
+                corrected = self.correction_trusted()
+                if corrected:
+                    J = J + self.residual
         else:
             J, error = J3.numpy().astype(np.float64), np.asarray(targets, np.float64) - surface.numpy()
         timings["render"] = time.perf_counter() - start
@@ -353,6 +384,6 @@ class JacobianController:
             predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)
             self._last_step = (np.array(targets, np.float64), used, np.where(used[:, None], error, 0.0), predicted)
             if p.correction > 0 and targets.shape[-1] == 2:
-                self._last_motion = (np.array(points, np.float64), used, J, du.copy())
+                self._last_motion = (np.array(points, np.float64), used, J_model, self.residual.copy(), du.copy())
         timings["solve"] = time.perf_counter() - start
-        return StepResult(du, used, error, surface.numpy(), timings)
+        return StepResult(du, used, error, surface.numpy(), timings, corrected)

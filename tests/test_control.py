@@ -149,6 +149,36 @@ def test_the_online_correction_learns_a_joint_the_model_has_backwards(rendered) 
     assert final_error(0.0) > 0.1  # without it the loop pushes channel 1 the wrong way
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_gate_uses_the_correction_only_where_the_model_is_wrong(rendered, seed: int) -> None:
+    # Targets drawn anew each step, so that δu is not driven by the tracker's noise; the points are
+    # tracked with 0.03 px of noise. Where the field is exact the residuals learn only that noise and
+    # predict the motion worse than the model alone: the gate settles on the model. Where the field
+    # has a channel backwards the corrected Jacobians predict better: the gate settles on them.
+    pixels, surface, J3 = rendered
+    model_J = projection_jacobians(surface, J3, K, POSE).numpy().astype(np.float64)
+    wall = SimpleNamespace(near=0.5, far=1.5, coarse=64, fine=16, box=None, encode=lambda *args: None,
+                           field=SimpleNamespace(bind=lambda encoding: wall_query))
+
+    def corrected_steps(plant: np.ndarray, params: ControlParams) -> list[bool]:
+        rng = np.random.default_rng(seed)
+        controller, u, used = JacobianController(wall, K.numpy(), POSE.numpy(), params), np.zeros(3), []
+        for _ in range(30):
+            points = pixels + plant @ u + rng.normal(0.0, 0.03, pixels.shape)
+            targets = pixels + plant @ rng.uniform(-0.5, 0.5, 3)
+            result = controller.step(None, points, targets, np.ones(len(pixels), bool), u)
+            used.append(result.corrected)
+            u = np.clip(u + result.du, -1, 1)
+        return used
+
+    backwards = model_J.copy()
+    backwards[:, :, 1] *= -1.0
+    assert not any(corrected_steps(model_J, ControlParams())[-10:])
+    assert all(corrected_steps(backwards, ControlParams())[-10:])
+    assert all(corrected_steps(model_J, ControlParams(gate_correction=False))[1:])  # ungated: always, once learnt
+    assert not any(corrected_steps(backwards, ControlParams(correction=0.0)))
+
+
 def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
     rng = np.random.default_rng(0)
     A = rng.normal(size=(10, 2, 4))
@@ -290,3 +320,4 @@ def test_the_command_line_defaults_are_the_controllers(command) -> None:
     params = ControlParams()
     for name in ("damping", "max_step", "min_points", "correction"):
         assert defaults[name] == getattr(params, name), name
+    assert defaults["always_correct"] == (not params.gate_correction)
