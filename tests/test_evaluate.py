@@ -39,7 +39,8 @@ def _truth(root: Path, episode: str, step: int) -> dict:
         obs = {k: data[k] for k in data.files}
     flow = obs["flow"].astype(np.float32)
     flow[obs["occluded"]] = np.nan
-    return {"depth": [resample.resize_depth(d, SIZE) for d in obs["depth"]],
+    # at a robot pixel the robot's depth (the median over its block's robot samples), as the shards have it
+    return {"depth": [resample.resize_depth(d, SIZE, regions=s >= 0) for d, s in zip(obs["depth"], obs["segmentation"])],
             "robot": [resample.resize_nearest(s >= 0, SIZE) for s in obs["segmentation"]],
             "flow": [resample.resize_flow(f, SIZE) for f in flow], "capture_depth": obs["depth"]}
 

@@ -197,6 +197,21 @@ def test_depth_downsampling_never_mixes_surfaces() -> None:
     assert resample.resize_depth(np.zeros((10, 10), np.float32), (2, 2)).max() == 0
 
 
+def test_depth_at_a_silhouette_pixel_is_its_own_regions() -> None:
+    # A 5x5 block whose centre sample is on the robot (1 m) while most of it is background (2 m): the
+    # mask calls the new pixel robot, so its depth must be the robot's, not the block's majority.
+    depth = np.full((5, 5), 2.0, np.float32)
+    robot = np.zeros((5, 5), bool)
+    robot[1:4, 2] = True
+    depth[robot] = 1.0
+    assert resample.resize_nearest(robot, (1, 1))[0, 0]
+    assert resample.resize_depth(depth, (1, 1))[0, 0] == 2.0
+    assert resample.resize_depth(depth, (1, 1), regions=robot)[0, 0] == 1.0
+    assert resample.resize_depth(depth, (1, 1), regions=~robot)[0, 0] == 1.0  # the centre's region, either way
+    depth[robot] = 0.0  # the robot's samples invalid: no depth rather than the background's
+    assert resample.resize_depth(depth, (1, 1), regions=robot)[0, 0] == 0.0
+
+
 def test_scaled_intrinsics_project_points_to_the_scaled_pixel() -> None:
     K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
     point = np.array([0.1, -0.05, 1.3])

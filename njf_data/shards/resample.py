@@ -7,7 +7,10 @@ coordinate (u' + 0.5) / s - 0.5.
 - RGB: area averaging, like a lower-resolution sensor.
 - Depth: never averaged across an edge, which would invent surfaces between foreground and
   background. With an integer factor, each new pixel takes the median of the valid depths
-  in its block (a real sample, robust to noise); otherwise the sample at its centre.
+  in its block (a real sample, robust to noise); otherwise the sample at its centre. Given the
+  regions (the robot mask), the median is over the samples of the centre sample's region only,
+  so that a pixel the mask calls robot has the robot's depth: over all of a silhouette pixel's
+  block the median can be the background's.
 - Flow and masks: the sample at the new pixel's centre, which is what a renderer predicts
   for that pixel's ray; flow vectors are multiplied by s.
 """
@@ -55,16 +58,27 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(rgb, tuple(size), interpolation=cv2.INTER_AREA)
 
 
-def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W) metres (0 = invalid) -> (h, w) metres, without mixing surfaces."""
+def resize_depth(depth: np.ndarray, size: tuple[int, int], regions: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) metres (0 = invalid) -> (h, w) metres, without mixing surfaces. ``regions`` (H, W), e.g. the
+    robot mask: each new pixel's median is taken over the samples of its centre sample's region (the
+    sample :func:`resize_nearest` gives the mask), 0 where that region has no valid depth in the block."""
     height, width = depth.shape
     if (width, height) == tuple(size):
         return depth.copy()
     factor = _integer_factor((width, height), size)
     if factor is None or factor == 1:
         return depth[np.ix_(_centre_indices(height, size[1]), _centre_indices(width, size[0]))].copy()
-    blocks = depth.reshape(size[1], factor, size[0], factor).transpose(0, 2, 1, 3).reshape(size[1], size[0], -1)
+
+    def to_blocks(image: np.ndarray) -> np.ndarray:
+        return image.reshape(size[1], factor, size[0], factor).transpose(0, 2, 1, 3).reshape(size[1], size[0], -1)
+
+    blocks = to_blocks(depth)
     valid = blocks > 0
+    if regions is not None:
+        if np.shape(regions) != depth.shape:
+            raise ValueError(f"regions of shape {np.shape(regions)} for a depth image of shape {depth.shape}")
+        centre = resize_nearest(regions, size)
+        valid &= to_blocks(np.asarray(regions)) == centre[..., None]
     ordered = np.sort(np.where(valid, blocks, np.inf), axis=-1)  # invalid samples sort last
     count = valid.sum(axis=-1)
     median = np.take_along_axis(ordered, np.maximum(count - 1, 0)[..., None] // 2, axis=-1)[..., 0]

@@ -101,7 +101,7 @@ def _make_tuple(episode, obs, following, cameras, frames, size, low, high, param
         K, world_from_camera = frames.camera(camera)
         robot = frames.mask(camera, obs.index)
         rgb.append(resample.resize_rgb(frame.rgb, size))
-        depth.append(resample.resize_depth(frame.depth_m, size))
+        depth.append(resample.resize_depth(frame.depth_m, size, regions=robot))
         flow.append(resample.resize_flow(frames.flow(camera, obs.index), size))
         mask.append(resample.resize_nearest(robot, size))
         Ks.append(resample.scale_intrinsics(K, s))
@@ -141,7 +141,8 @@ def compute_shard(ctx: UnitContext) -> dict:
     return {"samples": len(entries)}
 
 
-SHARD = register(Stage("shard", 1, shard_inputs, shard_units, compute_shard,
+# Version 2: depth resampled within the robot mask's regions (resample.resize_depth).
+SHARD = register(Stage("shard", 2, shard_inputs, shard_units, compute_shard,
                        "training tuples in WebDataset tar shards", "njf shard"))
 
 
