@@ -27,8 +27,8 @@ J_i + R_i, and after every step  R_i <- R_i + α (Δs_i - (J_i + R_i) Δu) Δu�
 rank-one update (as the baseline, :mod:`njf_model.broyden`) with the model's Jacobian as the
 prior instead of an exploration. Where the field is wrong about a joint (it cannot see one well,
 or the task leaves the training distribution) the loop learns the difference instead of
-pushing the same wrong way step after step. Where the field is right, the update learns only the
-tracker's noise, and acting on it makes the loop worse; so with ``gate_correction`` (default) the
+pushing the same wrong way step after step. Where the field is right, the update learns mostly the
+tracker's noise, and acting on it made the finger's loops worse (docs/control.md); so with ``gate_correction`` (default) the
 controller keeps, for the model's Jacobians and for the corrected ones, a decaying mean of how far
 the motion each predicted (before the step) was from the motion tracked, and solves with the
 corrected ones only while theirs is the smaller.
@@ -362,6 +362,7 @@ class JacobianController:
             if p.correction > 0:
                 if self.residual is None or len(self.residual) != n:  # new points: nothing learnt about them
                     self.residual, self._last_motion = np.zeros((n, 2, len(u))), None
+                    self.miss_model, self.miss_corrected = None, None
                 self._correct(np.asarray(points, np.float64), visible)
                 J_model = J
                 corrected = self.correction_trusted()
