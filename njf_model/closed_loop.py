@@ -446,7 +446,8 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             for name, seconds in out.timings_s.items():
                 times[name].append(seconds)
             times["total"].append(t_track + sum(out.timings_s.values()))
-            du, result.corrected_steps = out.du, result.corrected_steps + int(out.corrected)
+            du = out.du
+            result.corrected_steps += int(out.corrected)
         times["track"].append(t_track)
         u = np.clip(u + du, -1.0, 1.0)
         world.send(u)

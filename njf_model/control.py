@@ -264,7 +264,7 @@ class JacobianController:
         self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
         self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
         self.residual: np.ndarray | None = None  # (N, 2, n) online correction of the 2D Jacobians
-        self._last_motion: tuple | None = None  # (points, used, model's J, residual, du) of the last step
+        self._last_motion: tuple | None = None  # (points, used, model's J, du) of the last step
         # The gate: decaying mean squared miss (px²) of the motion predicted by the model's Jacobians
         # alone and by the corrected ones, each predicted before the step was seen.
         self.miss_model: float | None = None
@@ -282,13 +282,14 @@ class JacobianController:
         last, self._last_motion = self._last_motion, None
         if last is None or self.residual is None:
             return
-        before, used, J_model, residual, du = last
+        before, used, J_model, du = last
         norm2 = float(du @ du)
         rows = used & np.asarray(visible, bool)
         if norm2 < 1e-8 or not rows.any() or len(before) != len(points):
             return
         moved = points[rows] - before[rows]
-        miss = moved - (J_model[rows] + residual[rows]) @ du
+        # the residuals are as the last step had them: only this update changes them
+        miss = moved - (J_model[rows] + self.residual[rows]) @ du
         miss_model = moved - J_model[rows] @ du
         decay = self.params.correction_memory
         for name, value in (("miss_model", miss_model), ("miss_corrected", miss)):
@@ -385,6 +386,6 @@ class JacobianController:
             predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)
             self._last_step = (np.array(targets, np.float64), used, np.where(used[:, None], error, 0.0), predicted)
             if p.correction > 0 and targets.shape[-1] == 2:
-                self._last_motion = (np.array(points, np.float64), used, J_model, self.residual.copy(), du.copy())
+                self._last_motion = (np.array(points, np.float64), used, J_model, du.copy())
         timings["solve"] = time.perf_counter() - start
         return StepResult(du, used, error, surface.numpy(), timings, corrected)

@@ -46,7 +46,8 @@ def _summary(result, reference, world) -> dict:
             if result.per_step_marker_error_mm else None,
             "steps": result.steps, "reached": result.reached, "stop_reason": result.stop_reason,
             "reference_steps_done": result.reference_steps_done, "reference_steps": len(reference.commands),
-            "corrected_steps": result.corrected_steps, "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
+            "corrected_steps": result.corrected_steps,
+            "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
             "distance_to_goal": [{k: t[k] for k in ("step", "reference_step", "rms_px", "marker_error_mm",
                                                     "goal_error_mm", "tracking_error_px", "true_rms_px") if k in t}
                                  for t in result.trace]} | _tracking_summary(result.trace)
