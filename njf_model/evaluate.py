@@ -103,9 +103,10 @@ class EpisodeTruth:
         for c in order:
             exact = obs["flow"][c].astype(np.float32)
             exact[obs["occluded"][c]] = np.nan
+            on_robot = obs["segmentation"][c] >= 0
             # the robot's own depth at a robot pixel, as the shards have it (resample.resize_depth)
-            depth.append(resample.resize_depth(obs["depth"][c], self.size, regions=obs["segmentation"][c] >= 0))
-            robot.append(resample.resize_nearest(obs["segmentation"][c] >= 0, self.size))
+            depth.append(resample.resize_depth(obs["depth"][c], self.size, regions=on_robot))
+            robot.append(resample.resize_nearest(on_robot, self.size))
             flow.append(resample.resize_flow(exact, self.size))
         return {"depth": np.stack(depth), "robot": np.stack(robot), "flow": np.stack(flow),
                 "capture_depth": obs["depth"][order]}
