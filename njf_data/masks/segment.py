@@ -118,11 +118,11 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return (padded | (1 - flood)).astype(bool)[1:-1, 1:-1]
 
 
-def segment_episode(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, flow: np.ndarray,
-                    params: SegmentParams = SegmentParams()) -> tuple[np.ndarray, dict]:
-    """Masks (T+1, H, W) bool from rgb (T+1, H, W, 3) uint8, depth (T+1, H, W) metres, K (3, 3) and
-    flow (T, H, W, 2) pixels."""
-    seeds = motion_seeds(rgb, flow, params.motion_px, params.change_levels)
+def depth_foreground(depth_m: np.ndarray, K: np.ndarray,
+                     params: SegmentParams = SegmentParams()) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Steps 2 and 3 of the module's recipe, from depth alone: (foreground, no_depth, plane_found) from
+    depth (T+1, H, W) metres and K (3, 3); ``foreground`` and ``no_depth`` (pixels without a depth
+    reading after the median filter) are (T+1, H, W) bool."""
     valid = depth_m > 0
     background_depth = valid_median(depth_m, valid)
     plane = fit_support_plane(back_project(background_depth, K)[background_depth > 0],
@@ -134,19 +134,33 @@ def segment_episode(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, flow: n
     margin = np.maximum(params.depth_margin * background_depth,
                         4 * params.depth_noise_per_m2 * background_depth ** 2)
     height_threshold = np.maximum(params.height_m, 2 * params.depth_noise_per_m2 * background_depth ** 2)
+    foreground = np.zeros(depth_m.shape, bool)
+    no_depth = np.zeros(depth_m.shape, bool)
+    for t in range(len(depth_m)):
+        smooth = cv2.medianBlur(np.ascontiguousarray(depth_m[t], np.float32), params.smooth_px)
+        foreground[t] = (smooth > 0) & (smooth < background_depth - margin)
+        if plane is not None:
+            height = back_project(smooth, K) @ plane[:3] + plane[3]
+            foreground[t] |= on_plane & (smooth > 0) & (height > height_threshold)
+        no_depth[t] = smooth <= 0
+    return foreground, no_depth, plane is not None
+
+
+def segment_episode(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, flow: np.ndarray,
+                    params: SegmentParams = SegmentParams()) -> tuple[np.ndarray, dict]:
+    """Masks (T+1, H, W) bool from rgb (T+1, H, W, 3) uint8, depth (T+1, H, W) metres, K (3, 3) and
+    flow (T, H, W, 2) pixels."""
+    seeds = motion_seeds(rgb, flow, params.motion_px, params.change_levels)
+    depth_foregrounds, no_depth, plane_found = depth_foreground(depth_m, K, params)
     any_seed = seeds.any(axis=0)
     masks = np.zeros(seeds.shape, bool)
     for t in range(len(depth_m)):
-        smooth = cv2.medianBlur(np.ascontiguousarray(depth_m[t], np.float32), params.smooth_px)
-        foreground = (smooth > 0) & (smooth < background_depth - margin)
-        if plane is not None:
-            height = back_project(smooth, K) @ plane[:3] + plane[3]
-            foreground |= on_plane & (smooth > 0) & (height > height_threshold)
+        foreground = depth_foregrounds[t]
         # Motion speaks only where depth cannot (missing depth at silhouettes and thin parts):
         # estimated flow bleeds into the background around moving edges, and shadows move.
         # Only near what depth found: a shadow on a far floor without depth moves too.
         near = cv2.dilate(foreground.astype(np.uint8), _disk(params.seed_reach_px)) > 0
-        foreground = (foreground | (seeds[t] & (smooth <= 0) & near)).astype(np.uint8)
+        foreground = (foreground | (seeds[t] & no_depth[t] & near)).astype(np.uint8)
         foreground = cv2.morphologyEx(foreground, cv2.MORPH_CLOSE, _disk(params.close_px))
         # Regions join through small gaps (a joint turning about its own axis barely moves).
         count, labels = cv2.connectedComponents(cv2.dilate(foreground, _disk(params.bridge_px)), connectivity=8)
@@ -155,6 +169,6 @@ def segment_episode(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, flow: n
         keep[np.unique(labels[seeds[t] if seeds[t].any() else any_seed])] = True
         keep[0] = False
         masks[t] = fill_holes(keep[labels] & (foreground > 0))
-    info = {"plane_found": plane is not None, "mean_mask_fraction": round(float(masks.mean()), 6),
+    info = {"plane_found": plane_found, "mean_mask_fraction": round(float(masks.mean()), 6),
             "frames_without_seeds": int((~seeds.any(axis=(1, 2))).sum())}
     return masks, info
