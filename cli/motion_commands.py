@@ -11,7 +11,8 @@ from njf_cli.common import AppContext, dataset_argument, json_option, print_json
 from njf_data.dataset import Dataset
 from njf_data.masks.stage import run_segment, segment_params
 from njf_data.masks.segment import SegmentParams
-from njf_data.motion.flow import DEFAULT_METHOD, DIS_PRESETS, FLOW_METHODS, flow_params
+from njf_data.motion.flow import BACKGROUND_MODES, DEFAULT_BACKGROUND, DEFAULT_METHOD, DIS_PRESETS, FLOW_METHODS, \
+    flow_params
 from njf_data.motion.stages import run_extract_flow
 from njf_data.motion.track_stage import read_queries, run_track, track_params
 from njf_data.motion.tracking import TrackParams
@@ -38,13 +39,16 @@ def _report(app: AppContext, what: str, dataset: Dataset, result: RunResult, as_
               help="A local torchvision RAFT weights file (--method raft).")
 @click.option("--raft-model", type=click.Choice(["large", "small"]), default="large",
               help="Which RAFT the weights are for (--method raft).")
+@click.option("--background", type=click.Choice(BACKGROUND_MODES), default=DEFAULT_BACKGROUND, show_default=True,
+              help="masked: paint black what depth shows to be static background before estimating the flow "
+                   "(thin moving links are found far better); kept: the raw frames.")
 @stage_options
 @json_option
 @click.pass_obj
 def extract_flow(app: AppContext, dataset: Path, method: str, preset: str | None, raft_weights: str | None,
-                 raft_model: str, force: bool, workers: int, quiet: bool, as_json: bool) -> None:
+                 raft_model: str, background: str, force: bool, workers: int, quiet: bool, as_json: bool) -> None:
     """Dense optical flow t -> t+1 for every camera and step of DATASET, at capture resolution."""
-    params = flow_params(method, preset, raft_weights, raft_model)
+    params = flow_params(method, preset, raft_weights, raft_model, background)
     ds = Dataset.open(dataset)
     result = run_extract_flow(ds, params, force=force, workers=workers, progress=make_progress(quiet or as_json))
     _report(app, "extract-flow", ds, result, as_json, {"params": params})

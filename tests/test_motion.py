@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,6 +18,7 @@ from conftest import FINGER_128
 from conftest import njf_output as njf
 from njf_cli.main import main
 from njf_data.dataset import Dataset
+from njf_data.motion.flow import DEFAULT_FOREGROUND_MARGIN_PX, background_masks, dis_estimator, masked_flow
 from njf_data.motion.evaluate import tapvid_counts, tapvid_metrics
 from njf_data.motion.storage import FLOW_PX_PER_UNIT, Tracks, read_flow, write_flow
 from njf_data.motion.tracking import sample_flow
@@ -67,8 +69,9 @@ def test_outputs_validate_and_have_the_documented_shapes(motion_dataset: Dataset
 def test_flow_tracks_and_masks_meet_the_measured_bounds(capsys, motion_dataset: Dataset) -> None:
     report = evaluation(capsys, motion_dataset.root)
     assert report["flow_oracle"] is False
-    # Measured here (128x96, defaults): robot EPE 0.48 px, all pixels 0.039 px, outliers 2.9 %,
-    # track PA 0.94, occlusion accuracy 0.99, mask IoU 0.74 (0.59 in cam00, which sees the finger end-on).
+    # Measured here (128x96, defaults): robot EPE 0.40 px, all pixels 0.029 px, outliers 1.9 %,
+    # track PA 0.94, occlusion accuracy 0.997, mask IoU 0.74 (0.59 in cam00, which sees the finger end-on);
+    # with --background kept: 0.48, 0.039, 2.9 %, 0.94, 0.99, 0.74.
     assert report["flow_epe_robot_px"] < 0.8
     assert report["flow_epe_all_px"] < 0.08
     assert report["flow_outlier_rate_robot"] < 0.08
@@ -76,6 +79,60 @@ def test_flow_tracks_and_masks_meet_the_measured_bounds(capsys, motion_dataset: 
     assert report["track_occlusion_accuracy"] > 0.9
     assert report["mask_iou"] > 0.62
     assert set(report["per_camera"]) == {"cam00", "cam01", "cam02"}
+
+
+def _thin_bar_episode(steps: int = 6, speed_px: int = 12):
+    """A 4 px wide bar sliding ``speed_px`` per frame over a textured wall: rgb, depth (bar at 0.6 m, wall at
+    1 m), K, and each frame's bar mask."""
+    rng = np.random.default_rng(0)
+    height, width = 96, 128
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (height, width, 3)).astype(np.uint8), (3, 3), 0)
+    rgb, depth, bars = [], [], []
+    for t in range(steps):
+        bar = np.zeros((height, width), bool)
+        bar[30:70, 20 + speed_px * t:24 + speed_px * t] = True
+        image, d = texture.copy(), np.full((height, width), 1.0, np.float32)
+        image[bar], d[bar] = (230, 120, 40), 0.6
+        rgb.append(image), depth.append(d), bars.append(bar)
+    return rgb, np.stack(depth), np.array([[100.0, 0, 64], [0, 100, 48], [0, 0, 1]]), bars
+
+
+def test_masking_the_background_finds_a_thin_link_that_moves_past_its_width() -> None:
+    rgb, depth, K, bars = _thin_bar_episode()
+    estimate = dis_estimator("fine")
+    painted, static = background_masks(depth, K, DEFAULT_FOREGROUND_MARGIN_PX)
+    for t in range(len(rgb) - 1):
+        raw = estimate(rgb[t], rgb[t + 1])
+        masked = masked_flow(estimate, rgb[t], rgb[t + 1], painted[t], painted[t + 1], static[t])
+        bar_error = lambda flow: np.linalg.norm(flow[bars[t]] - [12, 0], axis=-1).mean()  # noqa: E731
+        # Measured: raw DIS keeps the bar still (error 12 px in every pair), masked 1.2-2.4 px.
+        assert bar_error(raw) > 8 and bar_error(masked) < 3
+        assert np.abs(masked[~bars[t] & static[t]]).max() == 0  # the wall does not move
+
+
+def test_a_camera_where_nothing_stands_out_by_depth_keeps_its_raw_frames(tmp_path: Path, capsys) -> None:
+    _, depth, K, _ = _thin_bar_episode()
+    assert background_masks(np.zeros_like(depth), K, DEFAULT_FOREGROUND_MARGIN_PX) is None
+    # At 32x24 the finger is a few pixels, lost in the depth's median filter in cam00 (measured; cam01 keeps
+    # some): the stage goes on with the raw frames there and says so per unit.
+    root = tmp_path / "tiny"
+    _run("capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "32", "--height", "24",
+         "--calibration-views", "0", "--episodes", "1", "--steps", "2", "--quiet")
+    _run("extract-flow", root, "--quiet")
+    units = read_record(Dataset.open(root), "extract-flow").units.values()
+    assert sorted(u["info"]["background_masked"] for u in units) == [False, True]
+
+
+def test_kept_background_is_recorded_and_differs_from_masked(tmp_path: Path, capsys, motion_dataset: Dataset) -> None:
+    root = tmp_path / "kept"
+    _run("capture", "sim", root, *FINGER, "--episodes", "1", "--steps", "3", "--quiet")
+    code, out, _ = njf(capsys, "extract-flow", root, "--background", "kept", "--json")
+    assert code == 0 and json.loads(out)["params"]["background"] == "kept"
+    kept = read_flow(root / "flow/episode-0000/cam01.npz")
+    code, out, _ = njf(capsys, "extract-flow", root, "--json")  # the default: a new key, so it recomputes
+    assert code == 0 and json.loads(out)["params"]["background"] == "masked"
+    assert read_record(Dataset.open(root), "extract-flow").params["foreground_margin_px"] == DEFAULT_FOREGROUND_MARGIN_PX
+    assert not np.array_equal(kept, read_flow(root / "flow/episode-0000/cam01.npz"))
 
 
 def test_groundtruth_oracle_is_exact_and_marked(tmp_path: Path, capsys, motion_dataset: Dataset) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 
 from njf_data.dataset import GROUNDTRUTH_DIR, Dataset
 from njf_data.errors import NjfError
-from njf_data.motion.flow import make_estimator
+from njf_data.motion.flow import background_masks, make_estimator, masked_flow
 from njf_data.motion.storage import camera_frames, episode_camera_units, flow_file, split_unit, write_flow
 from njf_data.progress import Progress
 from njf_data.stages import RunResult, Stage, UnitContext, register, run_stage
@@ -31,17 +31,31 @@ def groundtruth_flow(dataset_root: Path, episode: str, camera: str, steps: int) 
 
 def compute_flow_unit(ctx: UnitContext) -> dict:
     episode, camera = split_unit(ctx.unit)
+    masks = None
     if ctx.params["method"] == "groundtruth":
         steps = next(e.steps for e in ctx.dataset().manifest.episodes if e.id == episode)
         flow = groundtruth_flow(ctx.dataset_root, episode, camera, steps)
     else:
         estimate = make_estimator(ctx.params)
         frames = camera_frames(ctx.dataset_root, episode, camera)
-        flow = np.stack([estimate(a.rgb, b.rgb) for a, b in zip(frames[:-1], frames[1:])])
+        rgb = [f.rgb for f in frames]
+        if ctx.params.get("background") == "masked":
+            masks = background_masks(np.stack([f.depth_m for f in frames]), frames[0].calibration.K,
+                                     ctx.params["foreground_margin_px"])
+        if masks is not None:
+            painted, static = masks
+            flow = np.stack([masked_flow(estimate, rgb[t], rgb[t + 1], painted[t], painted[t + 1], static[t])
+                             for t in range(len(rgb) - 1)])
+        else:
+            flow = np.stack([estimate(a, b) for a, b in zip(rgb[:-1], rgb[1:])])
     write_flow(ctx.output(flow_file(episode, camera)), flow)
     magnitude = np.hypot(flow[..., 0], flow[..., 1])
-    return {"pairs": len(flow), "oracle": bool(ctx.params["oracle"]),
+    info = {"pairs": len(flow), "oracle": bool(ctx.params["oracle"]),
             "mean_flow_px": round(float(magnitude.mean()), 4), "max_flow_px": round(float(magnitude.max()), 3)}
+    if ctx.params.get("background") == "masked":
+        # False: nothing stood out of the background by depth in this camera, so its raw frames were used.
+        info["background_masked"] = masks is not None
+    return info
 
 
 FLOW = register(Stage("extract-flow", 1, ("capture",), episode_camera_units, compute_flow_unit,
