@@ -62,21 +62,35 @@ def _pick_views(cameras: int, batch: int, input_view_fraction: float, generator:
     return inputs, torch.where(same, inputs, (inputs + shift) % cameras)
 
 
-def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator: torch.Generator) -> torch.Tensor:
-    """(R, 2) integer pixel positions (x, y) of one target view."""
+def _pick_pixels(mask: torch.Tensor, rays: int, robot_fraction: float, generator: torch.Generator,
+                 flow: torch.Tensor | None = None, moving_fraction: float = 0.0) -> torch.Tensor:
+    """(R, 2) integer pixel positions (x, y) of one target view.
+
+    ``moving_fraction`` of the robot rays are drawn with a probability proportional to the
+    length of the view's flow (H, W, 2; NaN unknown counts as still), the rest uniformly: the
+    links that move most are the small distal ones, whose servos otherwise get a few rays a step."""
     height, width = mask.shape
     robot = torch.nonzero(mask.flatten()).flatten()
     n_robot = int(round(robot_fraction * rays)) if robot.numel() else 0
     chosen = torch.randint(height * width, (rays - n_robot,), generator=generator)
     if n_robot:
-        chosen = torch.cat([chosen, robot[torch.randint(robot.numel(), (n_robot,), generator=generator)]])
+        n_moving = int(round(moving_fraction * n_robot)) if flow is not None else 0
+        if n_moving:
+            speed = torch.nan_to_num(torch.linalg.vector_norm(flow.float().reshape(-1, 2)[robot], dim=-1), nan=0.0)
+            if speed.sum() > 0:
+                chosen = torch.cat([chosen, robot[torch.multinomial(speed, n_moving, replacement=True,
+                                                                    generator=generator)]])
+            else:
+                n_moving = 0
+        chosen = torch.cat([chosen, robot[torch.randint(robot.numel(), (n_robot - n_moving,), generator=generator)]])
     return torch.stack([chosen % width, chosen // width], dim=-1)
 
 
 def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fine: int, near: float, far: float,
                depth_sigma: float, background_probability: float, patch_probability: float,
                generator: torch.Generator, input_view_fraction: float = 0.0,
-               box: tuple[torch.Tensor, torch.Tensor] | None = None, large_inputs: bool = False) -> StepBatch:
+               box: tuple[torch.Tensor, torch.Tensor] | None = None, large_inputs: bool = False,
+               moving_fraction: float = 0.0) -> StepBatch:
     """One step's batch from collated loader tensors (B timesteps of C cameras).
 
     With ``box`` (low, high world corners, see :mod:`njf_model.bounds`) each ray is sampled
@@ -96,8 +110,8 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
         images, masks = batch["rgb"][rows, inputs], batch["mask"][rows, inputs]
     input_images = randomise_input(images, masks, generator, background_probability=background_probability,
                                    patch_probability=patch_probability)
-    pixels = torch.stack([_pick_pixels(batch["mask"][b, targets[b]], rays, robot_fraction, generator)
-                          for b in range(size)])
+    pixels = torch.stack([_pick_pixels(batch["mask"][b, targets[b]], rays, robot_fraction, generator,
+                                       batch["flow"][b, targets[b]], moving_fraction) for b in range(size)])
     x, y = pixels[..., 0], pixels[..., 1]
     target_K, target_pose = batch["K"][rows, targets], batch["world_from_camera"][rows, targets]
     origins, directions = pixel_rays(target_K, target_pose, pixels.float())

@@ -50,6 +50,7 @@ class TrainConfig:
     robot_box: bool = True  # sample rays only inside the box the training robot masks span (njf_model/bounds.py)
     robot_box_margin_m: float = 0.03
     robot_ray_fraction: float = 0.5  # share of rays drawn from robot pixels of the target view
+    moving_ray_fraction: float = 0.0  # share of those robot rays drawn in proportion to the pixel's flow length
     input_view_fraction: float = 0.5  # share of samples whose target view is the input view itself
     rgb_weight: float = 1.0
     depth_weight: float = 1.0

@@ -253,7 +253,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                            background_probability=config.background_probability,
                            patch_probability=config.patch_probability, generator=generator,
                            input_view_fraction=config.input_view_fraction, box=box_tensors,
-                           large_inputs=config.model.input_crop)
+                           large_inputs=config.model.input_crop, moving_fraction=config.moving_ray_fraction)
         losses = model(batch)
         if not torch.isfinite(losses["total"]):
             last = latest_checkpoint(run)

@@ -308,3 +308,25 @@ def _json_objects(text: str) -> list[str]:
             if depth == 0:
                 objects.append(text[start:i + 1])
     return objects
+
+
+def test_moving_rays_are_drawn_where_the_flow_is_long() -> None:
+    from njf_model.batch import _pick_pixels
+
+    mask = torch.zeros(12, 16, dtype=torch.bool)
+    mask[2:10, 3:12] = True  # 72 robot pixels
+    flow = torch.zeros(12, 16, 2)
+    flow[2:4, 3:5] = torch.tensor([3.0, 4.0])  # four of them move, 5 px
+    flow[5, 5] = torch.nan  # unknown flow counts as still
+    moving = flow.norm(dim=-1).nan_to_num(0) > 0
+
+    def picked(fraction: float) -> torch.Tensor:
+        pixels = _pick_pixels(mask, 400, 1.0, torch.Generator().manual_seed(0), flow, fraction)
+        return moving[pixels[:, 1], pixels[:, 0]]
+
+    assert picked(1.0).all()  # every robot ray on a moving pixel
+    assert 0.4 < picked(0.5).float().mean() < 0.6  # half of them, and the rest uniform (4 of 72)
+    assert picked(0.0).float().mean() < 0.15
+    # A view where nothing moves falls back to uniform robot rays.
+    still = _pick_pixels(mask, 50, 1.0, torch.Generator().manual_seed(0), torch.zeros(12, 16, 2), 1.0)
+    assert mask[still[:, 1], still[:, 0]].all()
