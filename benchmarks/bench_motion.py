@@ -31,7 +31,6 @@ from machine import machine  # noqa: E402
 from njf_data.dataset import Dataset  # noqa: E402
 from njf_data.motion.flow import DEFAULT_FOREGROUND_MARGIN_PX, DIS_PRESETS, background_masks, dis_estimator, \
     farneback_estimator, masked_flow  # noqa: E402
-from njf_data.motion.stages import groundtruth_flow  # noqa: E402
 from njf_data.motion.storage import camera_frames  # noqa: E402
 
 
@@ -49,11 +48,12 @@ def main() -> None:
     data = []
     for camera in cameras:
         frames = camera_frames(dataset.root, episode.id, camera)
-        truth = groundtruth_flow(dataset.root, episode.id, camera, episode.steps)
-        observations = [np.load(dataset.path(f"groundtruth/{episode.id}/obs-{t:06d}.npz"))
-                        for t in range(episode.steps)]
-        index = list(observations[0]["camera_ids"]).index(camera)
-        body = [o["segmentation"][index] for o in observations]
+        truth, body = [], []  # each observation's truth read once for both
+        for t in range(episode.steps):
+            with np.load(dataset.path(f"groundtruth/{episode.id}/obs-{t:06d}.npz")) as observation:
+                index = list(observation["camera_ids"]).index(camera)
+                truth.append(observation["flow"][index].astype(np.float32))
+                body.append(observation["segmentation"][index])
         scored = [b >= 0 for b in body]
         data.append(([f.rgb for f in frames], np.stack([f.depth_m for f in frames]), frames[0].calibration.K,
                      truth, body, scored))
