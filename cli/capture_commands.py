@@ -41,6 +41,8 @@ def capture() -> None:
               help="Board poses in the calibration session (0: none).")
 @click.option("--delta-fraction", type=click.FloatRange(0, 1, min_open=True), default=0.1,
               help="Bound of each random command change, as a fraction of the channel's safe range.")
+@click.option("--channels-per-step", type=click.IntRange(min=1), default=None,
+              help="Move only this many channels, drawn at random, per command change (default: all).")
 @click.option("--depth-noise/--no-depth-noise", default=True, help="RealSense D415-like noise on captured depth.")
 @click.option("--jacobian-every", type=click.IntRange(min=0), default=1,
               help="Record ground-truth marker Jacobians every N steps (0: never).")
@@ -51,8 +53,8 @@ def capture() -> None:
 @click.pass_obj
 def capture_sim(app: AppContext, dataset: Path, robot: str | None, mjcf: Path | None, cameras: int, episodes: int,
                 steps: int, width: int, height: int, seed: int, calibration_views: int, delta_fraction: float,
-                depth_noise: bool, jacobian_every: int, robot_options: tuple[str, ...], force: bool, workers: int,
-                quiet: bool, as_json: bool) -> None:
+                channels_per_step: int | None, depth_noise: bool, jacobian_every: int, robot_options: tuple[str, ...],
+                force: bool, workers: int, quiet: bool, as_json: bool) -> None:
     """Capture DATASET from the bundled sim, with ground truth for evaluating every later stage."""
     if (robot is None) == (mjcf is None):
         raise click.UsageError("give exactly one of --robot NAME and --mjcf PATH")
@@ -62,7 +64,8 @@ def capture_sim(app: AppContext, dataset: Path, robot: str | None, mjcf: Path | 
                                  depth_noise=depth_noise, jacobian_every=jacobian_every,
                                  robot_options=list(robot_options))
     params = {"driver": SIM_DRIVER, "driver_options": options, "episodes": episodes, "steps": steps, "seed": seed,
-              "calibration_views": calibration_views, "delta_fraction": delta_fraction}
+              "calibration_views": calibration_views, "delta_fraction": delta_fraction,
+              **_channels_per_step(channels_per_step)}
     result_dataset, result = run_capture(dataset, params, command_line=app.command_line, force=force,
                                          workers=workers, progress=make_progress(quiet or as_json))
     summary = {"dataset": str(result_dataset.root), **result.to_json()}
@@ -71,6 +74,11 @@ def capture_sim(app: AppContext, dataset: Path, robot: str | None, mjcf: Path | 
     else:
         app.console.print(f"captured {result.computed} recordings ({result.skipped} already done) into "
                           f"{result_dataset.root} in {result.seconds:.1f}s")
+
+
+def _channels_per_step(k: int | None) -> dict:
+    """The stage parameter only when asked for: captures made without it keep their parameters."""
+    return {} if k is None else {"channels_per_step": k}
 
 
 def _driver_options(text: str) -> dict:
@@ -103,15 +111,18 @@ def _driver_options(text: str) -> dict:
               help="Board poses in the calibration session (0: none; the driver must define a board).")
 @click.option("--delta-fraction", type=click.FloatRange(0, 1, min_open=True), default=0.1,
               help="Bound of each random command change, as a fraction of the channel's safe range.")
+@click.option("--channels-per-step", type=click.IntRange(min=1), default=None,
+              help="Move only this many channels, drawn at random, per command change (default: all).")
 @stage_options
 @json_option
 @click.pass_obj
 def capture_record(app: AppContext, dataset: Path, driver: str, driver_options: str, episodes: int, steps: int,
-                   seed: int, calibration_views: int, delta_fraction: float, force: bool, workers: int, quiet: bool,
-                   as_json: bool) -> None:
+                   seed: int, calibration_views: int, delta_fraction: float, channels_per_step: int | None,
+                   force: bool, workers: int, quiet: bool, as_json: bool) -> None:
     """Capture DATASET from any rig: the protocol drives your CaptureDriver class."""
     params = {"driver": driver, "driver_options": _driver_options(driver_options), "episodes": episodes,
-              "steps": steps, "seed": seed, "calibration_views": calibration_views, "delta_fraction": delta_fraction}
+              "steps": steps, "seed": seed, "calibration_views": calibration_views, "delta_fraction": delta_fraction,
+              **_channels_per_step(channels_per_step)}
     result_dataset, result = run_capture(dataset, params, command_line=app.command_line, force=force,
                                          workers=workers, progress=make_progress(quiet or as_json))
     if as_json:

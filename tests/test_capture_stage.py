@@ -64,3 +64,28 @@ def test_next_command_is_clipped_to_the_safe_range() -> None:
     low, high = np.array([0.0]), np.array([1.0])
     values = [sample_next_command(rng, np.array([0.99]), low, high, 0.5)[0] for _ in range(200)]
     assert min(values) >= 0.49 and max(values) == 1.0
+
+
+def test_channels_per_step_moves_only_that_many_channels(tmp_path: Path) -> None:
+    dataset, _ = run_capture(tmp_path / "ds", {**PARAMS, "channels_per_step": 1})
+    moved = []
+    for episode in ("episode-0000", "episode-0001", "episode-0002"):
+        _, observations = read_episode(dataset.path(f"capture/{episode}.mcap"))
+        steps = np.diff(np.array([o.command for o in observations]), axis=0)
+        moved += list((np.abs(steps) > 0).sum(axis=1))
+    assert max(moved) == 1 and sum(moved) >= len(moved) - 1, "one channel moves per step (clipping may hold it)"
+
+
+def test_every_channel_moving_draws_the_same_commands_as_before() -> None:
+    low, high, start = -np.ones(3), np.ones(3), np.zeros(3)
+    a = sample_next_command(np.random.default_rng(3), start, low, high, 0.2)
+    b = sample_next_command(np.random.default_rng(3), start, low, high, 0.2, channels_per_step=3)
+    c = sample_next_command(np.random.default_rng(3), start, low, high, 0.2, channels_per_step=2)
+    assert np.array_equal(a, b)
+    assert (c == 0).sum() == 1 and np.array_equal(c[c != 0], a[c != 0]), "k < n holds the others, same draws"
+
+
+def test_channels_per_step_outside_the_robot_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(NjfError, match="--channels-per-step must be between 1 and the robot's"):
+        run_capture(tmp_path / "ds", {**PARAMS, "channels_per_step": 9})
+    assert not (tmp_path / "ds").exists()

@@ -93,10 +93,20 @@ def sample_initial_command(rng: np.random.Generator, low: np.ndarray, high: np.n
 
 
 def sample_next_command(rng: np.random.Generator, command: np.ndarray, low: np.ndarray, high: np.ndarray,
-                        delta_fraction: float) -> np.ndarray:
-    """u_{t+1} = clip(u_t + δu), δu ~ U(-b, b) per channel with b = delta_fraction x the channel's range."""
+                        delta_fraction: float, channels_per_step: int | None = None) -> np.ndarray:
+    """u_{t+1} = clip(u_t + δu), δu ~ U(-b, b) per channel with b = delta_fraction x the channel's range.
+
+    ``channels_per_step`` k < n: only k channels, drawn at random each step, move; the rest hold.
+    A robot whose proximal joints swamp the image motion of its distal ones then shows each
+    distal joint's motion on its own in some steps. None (or k >= n) moves every channel and
+    draws exactly the same numbers as before the option existed.
+    """
     bound = delta_fraction * (high - low)
-    return np.clip(command + rng.uniform(-bound, bound), low, high)
+    delta = rng.uniform(-bound, bound)
+    if channels_per_step is not None and channels_per_step < len(command):
+        held = rng.choice(len(command), len(command) - channels_per_step, replace=False)
+        delta[held] = 0.0
+    return np.clip(command + delta, low, high)
 
 
 def _observe(driver: CaptureDriver, writer: EpisodeWriter, observer: EpisodeObserver | None,
@@ -108,7 +118,8 @@ def _observe(driver: CaptureDriver, writer: EpisodeWriter, observer: EpisodeObse
 
 
 def record_robot_episode(driver: CaptureDriver, writer: EpisodeWriter, rng: np.random.Generator, steps: int,
-                         delta_fraction: float, observer: EpisodeObserver | None = None) -> np.ndarray:
+                         delta_fraction: float, observer: EpisodeObserver | None = None,
+                         channels_per_step: int | None = None) -> np.ndarray:
     """Run one episode of ``steps`` random command changes (steps + 1 observations).
 
     Returns the (steps + 1, n) raw commands the robot settled at.
@@ -119,7 +130,7 @@ def record_robot_episode(driver: CaptureDriver, writer: EpisodeWriter, rng: np.r
     commands = []
     for step in range(steps + 1):
         if step > 0:
-            command = sample_next_command(rng, command, low, high, delta_fraction)
+            command = sample_next_command(rng, command, low, high, delta_fraction, channels_per_step)
         driver.send_command(command)
         driver.wait_until_settled()
         _observe(driver, writer, observer, command)

@@ -72,7 +72,7 @@ def compute_capture_unit(ctx: UnitContext) -> dict:
                 record_calibration_session(driver, writer, params["calibration_views"], observer)
             else:
                 record_robot_episode(driver, writer, np.random.default_rng(seed), params["steps"],
-                                     params["delta_fraction"], observer)
+                                     params["delta_fraction"], observer, params.get("channels_per_step"))
             observations = writer.observations
         info = dict(observer.finish()) if observer is not None else {}
     finally:
@@ -106,7 +106,9 @@ def run_capture(root: Path | str, params: Mapping[str, Any], *, name: str | None
     """Create (or reopen, to resume) the dataset at ``root`` and run the capture stage.
 
     ``params``: ``driver`` (module:Class), ``driver_options``, ``episodes``, ``steps``,
-    ``seed``, ``calibration_views``, ``delta_fraction``, optionally ``png_compression``.
+    ``seed``, ``calibration_views``, ``delta_fraction``, optionally ``png_compression`` and
+    ``channels_per_step`` (absent: every channel moves each step; only present when asked for, so
+    captures made before it existed stay current).
     """
     root = Path(root)
     if params["episodes"] < 1 or params["steps"] < 1:
@@ -117,6 +119,10 @@ def run_capture(root: Path | str, params: Mapping[str, Any], *, name: str | None
         raise NjfError(f"the command step bound must be in (0, 1] of each range, got {params['delta_fraction']}")
     driver = load_driver(params["driver"], params["driver_options"])
     try:
+        channels = len(driver.channels())
+        k = params.get("channels_per_step")
+        if k is not None and not 1 <= k <= channels:
+            raise NjfError(f"--channels-per-step must be between 1 and the robot's {channels} command channels, got {k}")
         if params["calibration_views"] > 0 and driver.board is None:
             raise NjfError(f"driver {params['driver']} has no calibration board; use --calibration-views 0")
         manifest = capture_manifest(driver, params, name or root.name, command_line)
