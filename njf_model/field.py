@@ -67,6 +67,7 @@ class FieldConfig:
     jacobian_layers: int = _ARCHITECTURE.jacobian_layers  # hidden layers of the surface Jacobian's MLP
     feature_skip: bool = _ARCHITECTURE.feature_skip  # feed the image features in again halfway up the trunk
     input_crop: bool = _ARCHITECTURE.input_crop  # encode the input image cropped to the robot box's projection
+    crop_scale: int = _ARCHITECTURE.crop_scale  # input_size is the training resolution times this
     box_low_m: tuple[float, float, float] | None = None  # the robot box (world) the crop frames
     box_high_m: tuple[float, float, float] | None = None
     input_size: tuple[int, int] | None = None  # (width, height) the encoder sees (the training resolution);

@@ -203,11 +203,16 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     if config.model.input_crop and box is None:
         raise NjfError("model.input_crop=true crops the input view to the robot box: keep robot_box=true, "
                        "or give --set model.input_crop=false")
+    if config.model.crop_scale != 1 and not (config.model.input_crop and isinstance(config.model.crop_scale, int)
+                                             and config.model.crop_scale >= 1):
+        raise NjfError(f"model.crop_scale={config.model.crop_scale!r}: give a whole number of at least 1, "
+                       "with model.input_crop=true (the scale is of the input crop)")
     box_corners = {} if box is None else {"box_low_m": tuple(box[0]), "box_high_m": tuple(box[1])}
     if config.model.jacobian not in JACOBIAN_FORMS:
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
+    encoder_size = tuple(side * config.model.crop_scale for side in index["resolution"])
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
-                               near_m=near, far_m=far, input_size=tuple(index["resolution"]), **world_coordinates,
+                               near_m=near, far_m=far, input_size=encoder_size, **world_coordinates,
                                **box_corners, **asdict(config.model))
     torch.manual_seed(config.seed)
     field = NeuralJacobianField(field_config)

@@ -116,3 +116,23 @@ def test_the_field_encodes_the_crop_and_maps_input_view_maps_through_it() -> Non
                                             box_high_m=tuple(CUBE_HIGH)))
     encoding = plain.encode(image, views["K"].float(), views["world_from_camera"].float())
     assert encoding.crop_grid is None and torch.equal(plain.as_encoded(encoding, views["mask"]), views["mask"])
+
+
+def test_a_crop_at_twice_the_size_gives_the_encoder_four_times_the_pixels_of_the_same_window() -> None:
+    def field(size):
+        return NeuralJacobianField(FieldConfig(n_commands=2, feature_dim=8, encoder_widths=(8, 8, 8), width=16,
+                                               jacobian_hidden=16, box_low_m=tuple(CUBE_LOW),
+                                               box_high_m=tuple(CUBE_HIGH), input_size=size))
+
+    views = _cube_views(EYES[:1])
+    image = torch.zeros(1, HEIGHT, WIDTH, 3, dtype=torch.uint8)
+    K_, pose = views["K"].float(), views["world_from_camera"].float()
+    single, double = field(None).encode(image, K_, pose), field((2 * WIDTH, 2 * HEIGHT)).encode(image, K_, pose)
+    assert double.image_size == (2 * WIDTH, 2 * HEIGHT)
+    assert double.features.shape[-2:] == (2 * single.features.shape[-2], 2 * single.features.shape[-1])
+    # the same window of the scene: twice the focal length, the centre where a pixel twice as fine puts it
+    assert torch.allclose(double.K[0, :2, :2], 2 * single.K[0, :2, :2], rtol=1e-5)
+    assert torch.allclose(double.K[0, :2, 2], 2 * (single.K[0, :2, 2] + 0.5) - 0.5, atol=1e-3)
+    seen = field((2 * WIDTH, 2 * HEIGHT)).as_encoded(double, views["mask"])
+    assert seen.shape == (1, 2 * HEIGHT, 2 * WIDTH)
+    assert abs(seen.float().mean() - field(None).as_encoded(single, views["mask"]).float().mean()) < 0.02

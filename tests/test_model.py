@@ -279,6 +279,24 @@ def test_inference_renders_and_its_pixel_jacobians_predict_its_flow(shards: Path
         model.encode(np.zeros((10, 10, 3), np.uint8), sample.K[0], sample.world_from_camera[0])
 
 
+def test_a_run_with_a_larger_input_crop_encodes_at_that_size(shards: Path, tmp_path: Path, capsys) -> None:
+    run = tmp_path / "crop2"
+    assert njf("train", shards, "--out", run, "--steps", "2", *TINY, "--set", "model.crop_scale=2", "--quiet") == 0
+    assert json.loads((run / "model.json").read_text())["field"]["input_size"] == [64, 48]  # twice 32x24
+    model = TrainedModel.load(run)
+    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
+    encoding = model.encode(model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0])
+    assert encoding.image_size == (64, 48) and encoding.features.shape[-2:] == (24, 32)
+    assert model.render(encoding, sample.K[1], sample.world_from_camera[1], torch.tensor([[4.0, 5.0]])).depth.shape == (1,)
+    capsys.readouterr()
+    for bad in ("model.crop_scale=0", "model.crop_scale=1.5"):
+        assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", bad, "--quiet") == 1
+        assert "model.crop_scale=" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "model.crop_scale=2",
+               "--set", "model.input_crop=false", "--quiet") == 1
+    assert "with model.input_crop=true" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
 def _first_test_sample(shards: Path) -> tuple[str, int]:
     entry = next(s for s in ShardIndex.open(Path(shards) / "shards").index["samples"]
                  if s["episode"] in ShardIndex.open(Path(shards) / "shards").index["split"]["test"])
