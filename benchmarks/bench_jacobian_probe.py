@@ -1,0 +1,198 @@
+"""What a run's Jacobian could be taught: an oracle probe on its frozen encoder (sim datasets only).
+
+    python benchmarks/bench_jacobian_probe.py RUN [--dataset D] [--step N] [--teacher jacobians|motion|flow]
+        [--position-only] [--extra-dataset D2] [--out FILE]
+
+The run's encoder is frozen; a fresh MLP (3 x 256) maps what the run's Jacobian network sees at a point
+(the encoder's features at its projection into the input view, its position, its offset from the
+encoder's depth estimate) to J (3 x n). It is fitted on the training episodes with one teacher:
+`jacobians`, the sim's marker Jacobians themselves; `motion`, each marker's true 3D motion over the
+step (J δu against it); `flow`, the shards' flow at robot pixels of the input view, anchored at their
+measured surface points (the run's own signal). Then it is scored, like the run's own Jacobian at the
+same points, against the sim's marker Jacobians on every visible marker of the held-out episodes:
+relative Frobenius error and cosine per channel. A probe that the run matches says the run learns what
+its signal holds; a probe that generalises badly even from the true Jacobians says the capture has too
+few configurations. Evaluation only: the sim's truth never reaches training. JSON out, machine named.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
+
+from njf_model.cameras import to_camera  # noqa: E402
+from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, jacobian_scores, visible_markers  # noqa: E402
+from njf_model.field import _sample_volume, positional_encoding  # noqa: E402
+from njf_model.inference import TrainedModel  # noqa: E402
+
+PIXELS_PER_VIEW = 120  # robot pixels drawn per view for the flow teacher
+JACOBIAN_SCALE_M = 0.1  # the probe's outputs are J in units of 10 cm per normalised command
+
+
+class FrozenInputs:
+    """The Jacobian network's inputs at world points of one encoded view, from the frozen run."""
+
+    def __init__(self, model: TrainedModel, position_only: bool):
+        self.model, self.position_only, self.raw = model, position_only, {}
+        # the encoder's own features, before the field's learnt projections of them: a hook keeps them
+        model.field.encoder.register_forward_hook(lambda module, inputs, output: self.raw.__setitem__("f", output))
+
+    def encode(self, sample, i: int):
+        return self.model.encode(self.model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
+
+    @torch.no_grad()
+    def __call__(self, encoding, points: torch.Tensor) -> torch.Tensor:
+        field = self.model.field
+        camera_points = to_camera(points[None], encoding.world_from_camera)
+        features = _sample_volume(self.raw["f"], encoding, camera_points)[0]
+        depth = _sample_volume(encoding.depth, encoding, camera_points)[0]
+        position = positional_encoding(field._centred(points[None], camera_points), field.config.frequencies)[0]
+        offset = positional_encoding((camera_points[0, :, 2:3] - depth) / field.config.depth_offset_scale_m,
+                                     field.config.frequencies)
+        if self.position_only:
+            features = torch.zeros_like(features)
+        return torch.cat([features, position, offset], -1)
+
+
+def marker_views(evaluator: Evaluator, inputs: FrozenInputs, split: str):
+    """Per visible marker view: (probe inputs, the run's own J at the marker, true J, δu, true 3D motion)."""
+    rows = {key: [] for key in ("x", "run", "truth", "delta", "motion")}
+    for sample in evaluation_samples(evaluator.folder, split, None):
+        truth = evaluator.truth(sample.episode)
+        measured = truth.marker_jacobians(sample.step)
+        if measured is None:
+            continue
+        points, jacobians = measured
+        after = truth.state["markers"][sample.step + 1]
+        for i, camera in enumerate(sample.camera_ids):
+            clean_depth = truth.observation(sample.step)["capture_depth"][i]
+            _, visible = visible_markers(points, truth.capture_K[camera], truth.capture_pose[camera], clean_depth)
+            if not visible.any():
+                continue
+            encoding = inputs.encode(sample, i)
+            world = torch.as_tensor(points[visible], dtype=torch.float32)
+            rows["x"].append(inputs(encoding, world))
+            with torch.no_grad():
+                rows["run"].append(inputs.model.field.query_jacobian(encoding, world[None])[0])
+            rows["truth"].append(torch.as_tensor(jacobians[visible], dtype=torch.float32))
+            rows["delta"].append(torch.as_tensor(sample.delta, dtype=torch.float32).expand(len(world), -1))
+            rows["motion"].append(torch.as_tensor(after[visible] - points[visible], dtype=torch.float32))
+    return {key: torch.cat(value) for key, value in rows.items()}
+
+
+def pixel_flows(evaluator: Evaluator, inputs: FrozenInputs, generator: np.random.Generator):
+    """Robot pixels of each training view: (probe inputs, d pixel / d world (2 x 3), δu, the shards' flow)."""
+    rows = {key: [] for key in ("x", "projection", "delta", "flow")}
+    for sample in evaluation_samples(evaluator.folder, "train", None):
+        for i in range(len(sample.camera_ids)):
+            depth, flow = sample.depth[i], sample.flow[i]
+            ys, xs = np.nonzero(sample.mask[i] & (depth > 0) & np.isfinite(flow).all(-1))
+            if len(ys) == 0:
+                continue
+            pick = generator.choice(len(ys), min(PIXELS_PER_VIEW, len(ys)), replace=False)
+            ys, xs = ys[pick], xs[pick]
+            K, pose = sample.K[i], sample.world_from_camera[i]
+            z = depth[ys, xs].astype(float)
+            camera = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], -1)
+            world = torch.as_tensor(camera @ pose[:3, :3].T + pose[:3, 3], dtype=torch.float32)
+            rows["x"].append(inputs(inputs.encode(sample, i), world))
+            d_camera = np.zeros((len(z), 2, 3))  # d (u, v) / d camera point
+            d_camera[:, 0, 0], d_camera[:, 0, 2] = K[0, 0] / z, -K[0, 0] * camera[:, 0] / z ** 2
+            d_camera[:, 1, 1], d_camera[:, 1, 2] = K[1, 1] / z, -K[1, 1] * camera[:, 1] / z ** 2
+            rows["projection"].append(torch.as_tensor(d_camera @ pose[:3, :3].T, dtype=torch.float32))
+            rows["delta"].append(torch.as_tensor(sample.delta, dtype=torch.float32).expand(len(z), -1))
+            rows["flow"].append(torch.as_tensor(flow[ys, xs], dtype=torch.float32))
+    return {key: torch.cat(value) for key, value in rows.items()}
+
+
+def fit(train: dict, teacher: str, n: int, iterations: int = 6000, batch: int = 1024) -> tuple[nn.Module, tuple]:
+    mean, std = train["x"].mean(0), train["x"].std(0) + 1e-6
+    x = (train["x"] - mean) / std
+    torch.manual_seed(0)
+    width = 256
+    probe = nn.Sequential(nn.Linear(x.shape[1], width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
+                          nn.Linear(width, width), nn.ReLU(), nn.Linear(width, 3 * n))
+    optimiser = torch.optim.Adam(probe.parameters(), 1e-3, weight_decay=1e-5)
+    for _ in range(iterations):
+        index = torch.randint(0, len(x), (batch,))
+        J = probe(x[index]).view(-1, 3, n)
+        if teacher == "jacobians":
+            loss = (J - train["truth"][index] / JACOBIAN_SCALE_M).pow(2).mean()
+        elif teacher == "motion":  # in units of 5 mm
+            moved = (J * JACOBIAN_SCALE_M @ train["delta"][index, :, None])[..., 0]
+            loss = (moved - train["motion"][index]).div(0.005).pow(2).mean()
+        else:  # pixels
+            moved = J * JACOBIAN_SCALE_M @ train["delta"][index, :, None]
+            loss = ((train["projection"][index] @ moved)[..., 0] - train["flow"][index]).pow(2).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return probe, (mean, std)
+
+
+def scores(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
+    relative, cosine = jacobian_scores(predicted.double().numpy(), truth.double().numpy())
+    return {"relative_frobenius": round(float(np.mean(relative)), 4),
+            "cosine_per_channel": [round(float(np.nanmean(cosine[:, k])), 3) for k in range(cosine.shape[1])]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--dataset", type=Path, help="Sim dataset with shards [default: the run's].")
+    parser.add_argument("--step", type=int, help="Checkpoint step [default: the latest].")
+    parser.add_argument("--teacher", choices=("jacobians", "motion", "flow"), default="jacobians")
+    parser.add_argument("--position-only", action="store_true", help="Zero the image features: position alone.")
+    parser.add_argument("--extra-dataset", type=Path, help="Another sim capture of the robot whose episodes (both "
+                        "splits) add training configurations (teacher jacobians or motion).")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.extra_dataset and args.teacher == "flow":
+        parser.error("--extra-dataset adds marker views: use it with --teacher jacobians or motion")
+    started = time.perf_counter()
+    checkpoint = args.run / "checkpoints" / f"step-{args.step:06d}.pt" if args.step is not None else None
+    model = TrainedModel.load(args.run, checkpoint)
+    dataset = args.dataset or Path(model.meta["dataset"])
+    evaluator = Evaluator(model, dataset, EvalOptions(split="test", views="input"))
+    if not evaluator.has_truth:
+        parser.error(f"{dataset} has no sim ground truth (groundtruth/): the probe needs the sim's marker Jacobians")
+    inputs = FrozenInputs(model, args.position_only)
+    held_out = marker_views(evaluator, inputs, "test")
+    if args.teacher == "flow":
+        train = pixel_flows(evaluator, inputs, np.random.default_rng(0))
+    else:
+        train = marker_views(evaluator, inputs, "train")
+        if args.extra_dataset:
+            extra = Evaluator(model, args.extra_dataset, EvalOptions(split="train", views="input"))
+            more = [marker_views(extra, inputs, split) for split in ("train", "test")]
+            train = {key: torch.cat([train[key]] + [m[key] for m in more]) for key in train}
+    probe, (mean, std) = fit(train, args.teacher, len(model.command_names))
+    with torch.no_grad():
+        predicted = probe((held_out["x"] - mean) / std).view(len(held_out["x"]), 3, -1) * JACOBIAN_SCALE_M
+    result = {"benchmark": "jacobian_probe", "machine": machine(), "command": " ".join(sys.argv),
+              "run": str(args.run), "step": args.step, "dataset": str(dataset), "teacher": args.teacher,
+              "position_only": args.position_only, "extra_dataset": str(args.extra_dataset or ""),
+              "training_points": len(train["x"]), "held_out_marker_views": len(held_out["x"]),
+              "run_at_true_points": scores(held_out["run"], held_out["truth"]),
+              "probe": scores(predicted, held_out["truth"]), "seconds": round(time.perf_counter() - started, 1)}
+    text = json.dumps(result, indent=1)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
