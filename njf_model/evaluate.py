@@ -118,6 +118,18 @@ class EpisodeTruth:
             return None
         return self.state["markers"][step], self.state["marker_jacobians"][steps.index(step)]
 
+    def seen_markers(self, step: int, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(markers (M, 3), GT Jacobians (M, 3, n), visible (M,)) at observation ``step`` for ``camera``:
+        visible where in its image and not hidden by the clean depth at capture resolution; None where
+        the Jacobians were not measured."""
+        measured = self.marker_jacobians(step)
+        if measured is None:
+            return None
+        points, jacobians = measured
+        clean_depth = self.observation(step)["capture_depth"][self.camera_ids.index(camera)]
+        _, visible = visible_markers(points, self.capture_K[camera], self.capture_pose[camera], clean_depth)
+        return points, jacobians, visible
+
 
 def visible_markers(points: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray, clean_depth: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -280,15 +292,11 @@ class Evaluator:
     def jacobian_record(self, sample: TrainingTuple, i: int, encoding) -> dict | None:
         """Input camera i: the visible markers' predicted vs ground-truth Jacobians (sim only)."""
         truth = self.truth(sample.episode)
-        measured = truth.marker_jacobians(sample.step) if truth is not None else None
-        if measured is None:
-            return None
-        points, gt_jacobians = measured
         camera = sample.camera_ids[i]
-        capture_depth = truth.observation(sample.step)["capture_depth"][i]
-        _, visible = visible_markers(points, truth.capture_K[camera], truth.capture_pose[camera], capture_depth)
-        if not visible.any():
+        seen = truth.seen_markers(sample.step, camera) if truth is not None else None
+        if seen is None or not seen[2].any():
             return None
+        points, gt_jacobians, visible = seen
         pixels, _ = visible_markers(points, sample.K[i], sample.world_from_camera[i], np.zeros(self.size[::-1]))
         rendered = self.model.render(encoding, sample.K[i], sample.world_from_camera[i],
                                      torch.as_tensor(pixels[visible], dtype=torch.float32))

@@ -238,14 +238,11 @@ def visualize(run: Path | str, episode: str, step: int, camera: str | None = Non
     surface, jacobian = rendered.surface[chosen], rendered.jacobian[chosen]
     truth = EpisodeTruth(dataset.root, episode, sample.camera_ids, (width, height)) \
         if (dataset.root / "groundtruth").is_dir() else None
-    measured = truth.marker_jacobians(step) if truth is not None else None
+    seen = truth.seen_markers(step, camera) if truth is not None else None
     markers = None
-    if measured is not None:
-        points, gt = measured
-        capture_depth = truth.observation(step)["capture_depth"][i]
-        _, visible = visible_markers(points, truth.capture_K[camera], truth.capture_pose[camera], capture_depth)
+    if seen is not None and seen[2].any():
+        points, gt, visible = seen
         pixels, _ = visible_markers(points, K, pose, np.zeros((height, width)))
-    if measured is not None and visible.any():
         at_markers = model.render(encoding, K, pose, torch.as_tensor(pixels[visible], dtype=torch.float32))
         markers = (pixels[visible], at_markers, torch.as_tensor(points[visible], dtype=torch.float32),
                    torch.as_tensor(gt[visible], dtype=torch.float32))
