@@ -30,8 +30,9 @@ import torch.nn as nn
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
-from njf_model.cameras import to_camera  # noqa: E402
-from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, jacobian_scores, visible_markers  # noqa: E402
+from njf_model.cameras import pixel_rays, to_camera  # noqa: E402
+from njf_model.control import projection_jacobians  # noqa: E402
+from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, jacobian_scores  # noqa: E402
 from njf_model.field import _sample_volume, positional_encoding  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -69,16 +70,12 @@ def marker_views(evaluator: Evaluator, inputs: FrozenInputs, split: str):
     rows = {key: [] for key in ("x", "run", "truth", "delta", "motion")}
     for sample in evaluation_samples(evaluator.folder, split, None):
         truth = evaluator.truth(sample.episode)
-        measured = truth.marker_jacobians(sample.step)
-        if measured is None:
-            continue
-        points, jacobians = measured
-        after = truth.state["markers"][sample.step + 1]
         for i, camera in enumerate(sample.camera_ids):
-            clean_depth = truth.observation(sample.step)["capture_depth"][i]
-            _, visible = visible_markers(points, truth.capture_K[camera], truth.capture_pose[camera], clean_depth)
-            if not visible.any():
+            seen = truth.seen_markers(sample.step, camera)
+            if seen is None or not seen[2].any():
                 continue
+            points, jacobians, visible = seen
+            after = truth.state["markers"][sample.step + 1]
             encoding = inputs.encode(sample, i)
             world = torch.as_tensor(points[visible], dtype=torch.float32)
             rows["x"].append(inputs(encoding, world))
@@ -101,16 +98,15 @@ def pixel_flows(evaluator: Evaluator, inputs: FrozenInputs, generator: np.random
                 continue
             pick = generator.choice(len(ys), min(PIXELS_PER_VIEW, len(ys)), replace=False)
             ys, xs = ys[pick], xs[pick]
-            K, pose = sample.K[i], sample.world_from_camera[i]
-            z = depth[ys, xs].astype(float)
-            camera = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], -1)
-            world = torch.as_tensor(camera @ pose[:3, :3].T + pose[:3, 3], dtype=torch.float32)
+            K = torch.as_tensor(sample.K[i], dtype=torch.float32)
+            pose = torch.as_tensor(sample.world_from_camera[i], dtype=torch.float32)
+            pixels = torch.as_tensor(np.stack([xs, ys], -1), dtype=torch.float32)
+            origins, directions = pixel_rays(K, pose, pixels)  # directions at camera z = 1: times the z-depth
+            world = origins + directions * torch.as_tensor(depth[ys, xs], dtype=torch.float32)[:, None]
             rows["x"].append(inputs(inputs.encode(sample, i), world))
-            d_camera = np.zeros((len(z), 2, 3))  # d (u, v) / d camera point
-            d_camera[:, 0, 0], d_camera[:, 0, 2] = K[0, 0] / z, -K[0, 0] * camera[:, 0] / z ** 2
-            d_camera[:, 1, 1], d_camera[:, 1, 2] = K[1, 1] / z, -K[1, 1] * camera[:, 1] / z ** 2
-            rows["projection"].append(torch.as_tensor(d_camera @ pose[:3, :3].T, dtype=torch.float32))
-            rows["delta"].append(torch.as_tensor(sample.delta, dtype=torch.float32).expand(len(z), -1))
+            # d pixel / d world point (2 x 3): the pixel motion of each world axis moved by one
+            rows["projection"].append(projection_jacobians(world, torch.eye(3).expand(len(world), 3, 3), K, pose))
+            rows["delta"].append(torch.as_tensor(sample.delta, dtype=torch.float32).expand(len(world), -1))
             rows["flow"].append(torch.as_tensor(flow[ys, xs], dtype=torch.float32))
     return {key: torch.cat(value) for key, value in rows.items()}
 
