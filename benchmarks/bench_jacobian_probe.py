@@ -1,7 +1,7 @@
 """What a run's Jacobian could be taught: an oracle probe on its frozen encoder (sim datasets only).
 
     python benchmarks/bench_jacobian_probe.py RUN [--dataset D] [--step N] [--teacher jacobians|motion|flow]
-        [--position-only] [--extra-dataset D2] [--out FILE]
+        [--position-only] [--extra-dataset D2 | --fit-dataset D2] [--out FILE]
 
 The run's encoder is frozen; a fresh MLP (3 x 256) maps what the run's Jacobian network sees at a point
 (the encoder's features at its projection into the input view, its position, its offset from the
@@ -12,7 +12,9 @@ measured surface points (the run's own signal). Then it is scored, like the run'
 same points, against the sim's marker Jacobians on every visible marker of the held-out episodes:
 relative Frobenius error and cosine per channel. A probe that the run matches says the run learns what
 its signal holds; a probe that generalises badly even from the true Jacobians says the capture has too
-few configurations. Evaluation only: the sim's truth never reaches training. JSON out, machine named.
+few configurations. `--fit-dataset` fits on another capture's training episodes instead, scored on the
+same held-out ones: two captures of as many steps whose poses spread differently compared on equal
+terms. Evaluation only: the sim's truth never reaches training. JSON out, machine named.
 """
 
 from __future__ import annotations
@@ -151,12 +153,16 @@ def main() -> None:
     parser.add_argument("--position-only", action="store_true", help="Zero the image features: position alone.")
     parser.add_argument("--extra-dataset", type=Path, help="Another sim capture of the robot whose episodes (both "
                         "splits) add training configurations (teacher jacobians or motion).")
+    parser.add_argument("--fit-dataset", type=Path, help="Another sim capture of the robot whose training "
+                        "episodes the probe is fitted on instead of the dataset's (scored on the dataset's held-out).")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.extra_dataset and args.teacher == "flow":
         parser.error("--extra-dataset adds marker views: use it with --teacher jacobians or motion")
+    if args.extra_dataset and args.fit_dataset:
+        parser.error("--extra-dataset adds to the dataset's training episodes, --fit-dataset replaces them: give one")
     started = time.perf_counter()
     checkpoint = args.run / "checkpoints" / f"step-{args.step:06d}.pt" if args.step is not None else None
     model = TrainedModel.load(args.run, checkpoint)
@@ -166,10 +172,14 @@ def main() -> None:
         parser.error(f"{dataset} has no sim ground truth (groundtruth/): the probe needs the sim's marker Jacobians")
     inputs = FrozenInputs(model, args.position_only)
     held_out = marker_views(evaluator, inputs, "test")
+    fitted_on = Evaluator(model, args.fit_dataset, EvalOptions(split="train", views="input")) if args.fit_dataset \
+        else evaluator
+    if args.teacher != "flow" and not fitted_on.has_truth:
+        parser.error(f"{args.fit_dataset} has no sim ground truth (groundtruth/): the probe needs the sim's marker Jacobians")
     if args.teacher == "flow":
-        train = pixel_flows(evaluator, inputs, np.random.default_rng(0))
+        train = pixel_flows(fitted_on, inputs, np.random.default_rng(0))
     else:
-        train = marker_views(evaluator, inputs, "train")
+        train = marker_views(fitted_on, inputs, "train")
         if args.extra_dataset:
             extra = Evaluator(model, args.extra_dataset, EvalOptions(split="train", views="input"))
             more = [marker_views(extra, inputs, split) for split in ("train", "test")]
@@ -180,6 +190,7 @@ def main() -> None:
     result = {"benchmark": "jacobian_probe", "machine": machine(), "command": " ".join(sys.argv),
               "run": str(args.run), "step": args.step, "dataset": str(dataset), "teacher": args.teacher,
               "position_only": args.position_only, "extra_dataset": str(args.extra_dataset or ""),
+              "fit_dataset": str(args.fit_dataset or ""),
               "training_points": len(train["x"]), "held_out_marker_views": len(held_out["x"]),
               "run_at_true_points": scores(held_out["run"], held_out["truth"]),
               "probe": scores(predicted, held_out["truth"]), "seconds": round(time.perf_counter() - started, 1)}
