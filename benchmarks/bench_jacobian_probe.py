@@ -144,6 +144,15 @@ def scores(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
             "cosine_per_channel": [round(float(np.nanmean(cosine[:, k])), 3) for k in range(cosine.shape[1])]}
 
 
+def sim_evaluator(parser: argparse.ArgumentParser, model: TrainedModel, dataset: Path, split: str,
+                  needs_truth: bool = True) -> Evaluator:
+    """An evaluator of the run on a capture, refused when the marker teachers or scores need the sim's truth."""
+    evaluator = Evaluator(model, dataset, EvalOptions(split=split, views="input"))
+    if needs_truth and not evaluator.has_truth:
+        parser.error(f"{dataset} has no sim ground truth (groundtruth/): the probe needs the sim's marker Jacobians")
+    return evaluator
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -167,21 +176,17 @@ def main() -> None:
     checkpoint = args.run / "checkpoints" / f"step-{args.step:06d}.pt" if args.step is not None else None
     model = TrainedModel.load(args.run, checkpoint)
     dataset = args.dataset or Path(model.meta["dataset"])
-    evaluator = Evaluator(model, dataset, EvalOptions(split="test", views="input"))
-    if not evaluator.has_truth:
-        parser.error(f"{dataset} has no sim ground truth (groundtruth/): the probe needs the sim's marker Jacobians")
+    evaluator = sim_evaluator(parser, model, dataset, "test")
     inputs = FrozenInputs(model, args.position_only)
     held_out = marker_views(evaluator, inputs, "test")
-    fitted_on = Evaluator(model, args.fit_dataset, EvalOptions(split="train", views="input")) if args.fit_dataset \
-        else evaluator
-    if args.teacher != "flow" and not fitted_on.has_truth:
-        parser.error(f"{args.fit_dataset} has no sim ground truth (groundtruth/): the probe needs the sim's marker Jacobians")
+    fitted_on = sim_evaluator(parser, model, args.fit_dataset, "train", needs_truth=args.teacher != "flow") \
+        if args.fit_dataset else evaluator
     if args.teacher == "flow":
         train = pixel_flows(fitted_on, inputs, np.random.default_rng(0))
     else:
         train = marker_views(fitted_on, inputs, "train")
         if args.extra_dataset:
-            extra = Evaluator(model, args.extra_dataset, EvalOptions(split="train", views="input"))
+            extra = sim_evaluator(parser, model, args.extra_dataset, "train")
             more = [marker_views(extra, inputs, split) for split in ("train", "test")]
             train = {key: torch.cat([train[key]] + [m[key] for m in more]) for key in train}
     probe, (mean, std) = fit(train, args.teacher, len(model.command_names))
