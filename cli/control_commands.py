@@ -40,10 +40,6 @@ def control_options(func):
         click.option("--always-correct", is_flag=True, default=False,
                      help="Use the corrected Jacobians as soon as they are learnt, not only while they "
                           "predict better than the model's."),
-        click.option("--channel-scaling", is_flag=True, default=False,
-                     help="Also correct online one factor per command channel, shared by all points, fitted "
-                          "to the tracked motion (learns a column the model has backwards or too large in a "
-                          "few steps); gated like --correction."),
         click.option("--tracking", type=click.Choice(["lk", "oracle"]), default="lk",
                      help="lk: the loop's tracker; oracle: the sim's true point positions (measures the "
                           "controller apart from the tracker; sim only, never a deployable setting)."),
@@ -58,7 +54,7 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step,
-         correction, always_correct, channel_scaling, tracking, out, quiet, as_json, scenarios, controllers):
+         correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -68,8 +64,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
-                           min_points=min_points, correction=correction, gate_correction=not always_correct,
-                           channel_scaling=channel_scaling)
+                           min_points=min_points, correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking)

@@ -33,13 +33,6 @@ controller keeps, for the model's Jacobians and for the corrected ones, a decayi
 the motion each predicted (before the step) was from the motion tracked, and solves with the
 corrected ones only while theirs is the smaller.
 
-With ``channel_scaling`` the correction also (or, with ``correction`` 0, only) scales the model's
-columns: J_i diag(s), one factor per command channel shared by every point, s fitted by least
-squares to the motion tracked over the last steps (decaying, pulled towards 1 where a channel has
-barely moved). n numbers learnt from all points at once, where the residuals learn 2 x n per point
-from one δu direction at a time: a column the field has backwards or several times too large
-(poppy's wrist) is found within a few steps; one it has pointing elsewhere is not.
-
 Rendering: the first step samples every ray coarse-to-fine over [near, far]; later steps sample
 only ``guided_samples`` depths within ``guide_width_m`` of the depth the same point had at the
 previous step (tracked points stay on the surface), which is what makes the loop fast. The
@@ -88,15 +81,6 @@ class ControlParams:
     correction: float = 0.2
     gate_correction: bool = True   # False: use the corrected Jacobians as soon as they are learnt
     correction_memory: float = 0.7  # decay per step of the two prediction errors the gate compares
-    # The other online correction: one factor per command channel, shared by all points, fitted to the
-    # tracked motion (J_i diag(s)). Broyden's residuals learn 2 x n numbers per point from one δu
-    # direction at a time; n factors are learnt from every point at once, so a column the model has
-    # backwards or several times too large (poppy's wrist, docs/control.md) is rescaled within a few
-    # steps. Gated like the residuals; both can be on (J_i diag(s) + R_i).
-    channel_scaling: bool = False
-    scale_memory: float = 0.8      # decay per step of the evidence the factors are fitted to
-    scale_prior: float = 0.03      # pull towards 1, relative to the mean evidence per channel
-    scale_range: tuple[float, float] = (-1.0, 2.0)  # a factor may flip a column, not blow it up
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -285,25 +269,12 @@ class JacobianController:
         # alone and by the corrected ones, each predicted before the step was seen.
         self.miss_model: float | None = None
         self.miss_corrected: float | None = None
-        # channel_scaling: the factors (n,) and the decaying normal equations they solve
-        self.channel_scale: np.ndarray | None = None
-        self._scale_evidence: tuple[np.ndarray, np.ndarray] | None = None
-
-    @property
-    def corrects(self) -> bool:
-        """Whether either online correction is on."""
-        return self.params.correction > 0 or self.params.channel_scaling
 
     def reset(self) -> None:
         self.depth_guess, self.confirmed, self.empty, self._steps = None, None, None, 0
         self.damping_scale, self._last_step = 1.0, None
         self.residual, self._last_motion = None, None
         self.miss_model, self.miss_corrected = None, None
-        self.channel_scale, self._scale_evidence = None, None
-
-    def corrected_jacobians(self, J_model: np.ndarray, rows=slice(None)) -> np.ndarray:
-        """J_i diag(s) + R_i for the points ``rows`` of the current point set, from the model's J_model."""
-        return J_model * self.channel_scale[None, None, :] + self.residual[rows]
 
     def _correct(self, points: np.ndarray, visible: np.ndarray) -> None:
         """Broyden's update of the residuals from the motion the last step's δu made, and the gate's
@@ -317,28 +288,14 @@ class JacobianController:
         if norm2 < 1e-8 or not rows.any() or len(before) != len(points):
             return
         moved = points[rows] - before[rows]
-        # the residuals and factors are as the last step had them: only this update changes them
-        miss = moved - self.corrected_jacobians(J_model[rows], rows) @ du
+        # the residuals are as the last step had them: only this update changes them
+        miss = moved - (J_model[rows] + self.residual[rows]) @ du
         miss_model = moved - J_model[rows] @ du
         decay = self.params.correction_memory
         for name, value in (("miss_model", miss_model), ("miss_corrected", miss)):
             now, kept = float(np.mean(np.sum(value ** 2, -1))), getattr(self, name)
             setattr(self, name, now if kept is None else decay * kept + (1 - decay) * now)
         self.residual[rows] += self.params.correction * miss[:, :, None] * du[None, None, :] / norm2
-        if self.params.channel_scaling:
-            self._fit_channel_scale(J_model[rows], moved - self.residual[rows] @ du, du)
-
-    def _fit_channel_scale(self, J_model: np.ndarray, moved: np.ndarray, du: np.ndarray) -> None:
-        """The factors s minimising the decayed sum over steps of mean_i ||moved_i - J_i diag(s) δu||²,
-        pulled towards 1 where a channel has had little motion to learn from."""
-        p, n = self.params, len(du)
-        columns = (J_model * du[None, None, :]).reshape(-1, n)  # each channel's share of the predicted motion
-        A, b = columns.T @ columns / len(J_model), columns.T @ moved.reshape(-1) / len(J_model)
-        if self._scale_evidence is not None:
-            A, b = A + p.scale_memory * self._scale_evidence[0], b + p.scale_memory * self._scale_evidence[1]
-        self._scale_evidence = (A, b)
-        prior = p.scale_prior * max(float(np.trace(A)) / n, 1e-12)
-        self.channel_scale = np.clip(np.linalg.solve(A + prior * np.eye(n), b + prior), *p.scale_range)
 
     def correction_trusted(self) -> bool:
         """Whether the solve uses the corrected Jacobians: always once learnt without the gate; with it,
@@ -403,17 +360,15 @@ class JacobianController:
         if targets.shape[-1] == 2:
             J = projection_jacobians(surface, J3, self._K_t, self._pose_t).numpy().astype(np.float64)
             error = np.asarray(targets, np.float64) - points
-            if self.corrects:
+            if p.correction > 0:
                 if self.residual is None or len(self.residual) != n:  # new points: nothing learnt about them
                     self.residual, self._last_motion = np.zeros((n, 2, len(u))), None
                     self.miss_model, self.miss_corrected = None, None
-                if self.channel_scale is None:  # the factors belong to the channels, not the points: kept
-                    self.channel_scale = np.ones(len(u))
                 self._correct(np.asarray(points, np.float64), visible)
                 J_model = J
                 corrected = self.correction_trusted()
                 if corrected:
-                    J = self.corrected_jacobians(J)
+                    J = J + self.residual
         else:
             J, error = J3.numpy().astype(np.float64), np.asarray(targets, np.float64) - surface.numpy()
         timings["render"] = time.perf_counter() - start
@@ -430,7 +385,7 @@ class JacobianController:
         if used.any():
             predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)
             self._last_step = (np.array(targets, np.float64), used, np.where(used[:, None], error, 0.0), predicted)
-            if self.corrects and targets.shape[-1] == 2:
+            if p.correction > 0 and targets.shape[-1] == 2:
                 self._last_motion = (np.array(points, np.float64), used, J_model, du.copy())
         timings["solve"] = time.perf_counter() - start
         return StepResult(du, used, error, surface.numpy(), timings, corrected)

@@ -149,29 +149,6 @@ def test_the_online_correction_learns_a_joint_the_model_has_backwards(rendered) 
     assert final_error(0.0) > 0.1  # without it the loop pushes channel 1 the wrong way
 
 
-@pytest.mark.parametrize("plant_scale", [-1.0, 1 / 3])
-def test_channel_scaling_learns_a_column_backwards_or_too_large(rendered, plant_scale: float) -> None:
-    # The robot moves along channel 1 the other way than the field says, or a third as far: one factor
-    # per channel, fitted from every point's tracked motion, finds it and the loop reaches the goal.
-    pixels, surface, J3 = rendered
-    model_J = projection_jacobians(surface, J3, K, POSE).numpy().astype(np.float64)
-    plant = model_J.copy()
-    plant[:, :, 1] *= plant_scale
-    goal_u = np.array([0.2, 0.3, -0.1])
-    targets = pixels + plant @ goal_u
-    wall = SimpleNamespace(near=0.5, far=1.5, coarse=64, fine=16, box=None, encode=lambda *args: None,
-                           field=SimpleNamespace(bind=lambda encoding: wall_query))
-    controller = JacobianController(wall, K.numpy(), POSE.numpy(), ControlParams(correction=0.0, channel_scaling=True))
-    u = np.zeros(3)
-    for _ in range(40):
-        points = pixels + plant @ u
-        u = np.clip(u + controller.step(None, points, targets, np.ones(len(pixels), bool), u).du, -1, 1)
-    assert np.abs(u - goal_u).max() < 0.01
-    # (the pull towards 1 biases a factor by a few per cent)
-    assert controller.channel_scale[1] == pytest.approx(plant_scale, abs=0.1)
-    assert controller.channel_scale[[0, 2]] == pytest.approx([1.0, 1.0], abs=0.1)  # the right columns stay
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_gate_uses_the_correction_only_where_the_model_is_wrong(rendered, seed: int) -> None:
     # Targets drawn anew each step, so that δu is not driven by the tracker's noise; the points are
@@ -183,7 +160,7 @@ def test_the_gate_uses_the_correction_only_where_the_model_is_wrong(rendered, se
     wall = SimpleNamespace(near=0.5, far=1.5, coarse=64, fine=16, box=None, encode=lambda *args: None,
                            field=SimpleNamespace(bind=lambda encoding: wall_query))
 
-    def corrected_steps(plant: np.ndarray, params: ControlParams, scales: list | None = None) -> list[bool]:
+    def corrected_steps(plant: np.ndarray, params: ControlParams) -> list[bool]:
         rng = np.random.default_rng(seed)
         controller, u, used = JacobianController(wall, K.numpy(), POSE.numpy(), params), np.zeros(3), []
         for _ in range(30):
@@ -192,8 +169,6 @@ def test_the_gate_uses_the_correction_only_where_the_model_is_wrong(rendered, se
             result = controller.step(None, points, targets, np.ones(len(pixels), bool), u)
             used.append(result.corrected)
             u = np.clip(u + result.du, -1, 1)
-        if scales is not None:
-            scales.append(controller.channel_scale)
         return used
 
     backwards = model_J.copy()
@@ -202,12 +177,6 @@ def test_the_gate_uses_the_correction_only_where_the_model_is_wrong(rendered, se
     assert all(corrected_steps(backwards, ControlParams())[-10:])
     assert all(corrected_steps(model_J, ControlParams(gate_correction=False))[1:])  # ungated: always, once learnt
     assert not any(corrected_steps(backwards, ControlParams(correction=0.0)))
-    # Scaling an exact field's columns fits only the noise: the factors stay near 1, so which the gate
-    # picks hardly matters; a backwards column it learns, and the gate takes it.
-    scaling, scales = ControlParams(correction=0.0, channel_scaling=True), []
-    corrected_steps(model_J, scaling, scales)
-    assert scales[0] == pytest.approx(np.ones(3), abs=0.1)
-    assert all(corrected_steps(backwards, scaling)[-10:])
 
 
 def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
@@ -352,4 +321,3 @@ def test_the_command_line_defaults_are_the_controllers(command) -> None:
     for name in ("damping", "max_step", "min_points", "correction"):
         assert defaults[name] == getattr(params, name), name
     assert defaults["always_correct"] == (not params.gate_correction)
-    assert defaults["channel_scaling"] == params.channel_scaling
