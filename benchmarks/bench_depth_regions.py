@@ -1,0 +1,95 @@
+"""Where a run's held-out depth error on the robot is: silhouette, depth edges or the links' inside.
+
+    python benchmarks/bench_depth_regions.py RUN --dataset D [--step N] [--samples 4] [--threads 1]
+
+Each held-out sample is encoded from each of its cameras and rendered into that same camera (as
+`njf eval-depth-flow --views input` does). Every robot pixel with the sim's robot depth is put in
+one region: `silhouette` (a 4-neighbour is off the robot), `depth_edge` (a 4-neighbour on the robot
+lies over 2 cm away in depth: one link in front of another) or `interior`. Per region: its share of
+the pixels and of the summed error, mean and median |error| in mm, the share over 20 mm, and of
+those how many the model put behind the truth (the rest are in front of it). Pixels are pooled over
+all images, so the overall mean differs a little from eval-depth-flow's mean of per-image means.
+Prints JSON naming the machine. Evaluation only: sim ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine  # noqa: E402
+
+from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples  # noqa: E402
+from njf_model.inference import TrainedModel  # noqa: E402
+
+REGIONS = ("silhouette", "depth_edge", "interior")
+DEPTH_EDGE_M = 0.02
+LARGE_MM = 20.0
+
+
+def regions(robot: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
+    """The three regions of the robot pixels (H, W) given the robot's depth (H, W) in metres."""
+    height, width = robot.shape
+    padded_robot = np.pad(robot, 1, constant_values=False)
+    padded_depth = np.pad(depth, 1, mode="edge")
+    silhouette, edge = np.zeros_like(robot), np.zeros_like(robot)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        neighbour_robot = padded_robot[1 + dy:1 + dy + height, 1 + dx:1 + dx + width]
+        neighbour_depth = padded_depth[1 + dy:1 + dy + height, 1 + dx:1 + dx + width]
+        silhouette |= ~neighbour_robot
+        edge |= neighbour_robot & (np.abs(neighbour_depth - depth) > DEPTH_EDGE_M)
+    return {"silhouette": robot & silhouette, "depth_edge": robot & ~silhouette & edge,
+            "interior": robot & ~silhouette & ~edge}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--dataset", type=Path, required=True, help="A sim capture with shards (its held-out split).")
+    parser.add_argument("--step", type=int, help="The checkpoint's step [default: the latest].")
+    parser.add_argument("--samples", type=int, default=4, help="Held-out samples, spread as eval-depth-flow spreads them.")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    checkpoint = args.run / "checkpoints" / f"step-{args.step:06d}.pt" if args.step else None
+    model = TrainedModel.load(args.run, checkpoint)
+    evaluator = Evaluator(model, args.dataset, EvalOptions(split="test", views="input", max_samples=args.samples))
+    if not evaluator.has_truth:
+        sys.exit(f"error: {args.dataset} has no sim ground truth (groundtruth/); use a capture from `njf capture sim`")
+    signed: dict[str, list[np.ndarray]] = {name: [] for name in REGIONS}
+    for sample in evaluation_samples(evaluator.folder, "test", args.samples):
+        truth = evaluator.truth(sample.episode).observation(sample.step)
+        for i in range(len(sample.camera_ids)):
+            encoding = evaluator.encode(model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
+            depth, _ = evaluator.render(encoding, sample.K[i], sample.world_from_camera[i])
+            reference = truth["depth"][i]
+            valid = truth["robot"][i] & (reference > 0) & (reference <= model.far)
+            for name, where in regions(truth["robot"][i], reference).items():
+                signed[name].append((depth - reference)[where & valid] * 1000.0)
+    errors = {name: np.abs(np.concatenate(values)) for name, values in signed.items()}
+    pooled = np.concatenate(list(errors.values()))
+    result = {}
+    for name in REGIONS:
+        error, sign = errors[name], np.concatenate(signed[name])
+        large = error > LARGE_MM
+        result[name] = {"pixel_share": float(error.size / pooled.size), "error_share": float(error.sum() / pooled.sum()),
+                        "mean_mm": float(error.mean()), "median_mm": float(np.median(error)),
+                        "share_over_20mm": float(large.mean()),
+                        "behind_truth_share_of_over_20mm": float((sign[large] > 0).mean()) if large.any() else None}
+    worst = np.sort(pooled)[int(0.95 * pooled.size):]
+    print(json.dumps({"benchmark": "depth_regions", "machine": machine(),
+                      "command": "python benchmarks/bench_depth_regions.py " + " ".join(sys.argv[1:]),
+                      "run": str(args.run), "checkpoint_step": model.step, "dataset": str(args.dataset),
+                      "samples": args.samples, "robot_pixels": int(pooled.size), "mean_mm": float(pooled.mean()),
+                      "median_mm": float(np.median(pooled)), "worst_5pct_error_share": float(worst.sum() / pooled.sum()),
+                      "regions": result}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
