@@ -25,8 +25,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
+from njf_data.errors import NjfError  # noqa: E402
 from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
+from njf_model.train import checkpoint_at  # noqa: E402
 
 REGIONS = ("silhouette", "depth_edge", "interior")
 DEPTH_EDGE_M = 0.02
@@ -57,7 +59,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    checkpoint = args.run / "checkpoints" / f"step-{args.step:06d}.pt" if args.step else None
+    try:
+        checkpoint = checkpoint_at(args.run, args.step) if args.step is not None else None
+    except NjfError as error:
+        parser.error(str(error))
     model = TrainedModel.load(args.run, checkpoint)
     evaluator = Evaluator(model, args.dataset, EvalOptions(split="test", views="input", max_samples=args.samples))
     if not evaluator.has_truth:

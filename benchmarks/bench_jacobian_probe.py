@@ -32,11 +32,13 @@ import torch.nn as nn
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
+from njf_data.errors import NjfError  # noqa: E402
 from njf_model.cameras import pixel_rays, to_camera  # noqa: E402
 from njf_model.control import projection_jacobians  # noqa: E402
 from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, jacobian_scores  # noqa: E402
 from njf_model.field import _sample_volume, positional_encoding  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
+from njf_model.train import checkpoint_at  # noqa: E402
 
 PIXELS_PER_VIEW = 120  # robot pixels drawn per view for the flow teacher
 JACOBIAN_SCALE_M = 0.1  # the probe's outputs are J in units of 10 cm per normalised command
@@ -173,7 +175,10 @@ def main() -> None:
     if args.extra_dataset and args.fit_dataset:
         parser.error("--extra-dataset adds to the dataset's training episodes, --fit-dataset replaces them: give one")
     started = time.perf_counter()
-    checkpoint = args.run / "checkpoints" / f"step-{args.step:06d}.pt" if args.step is not None else None
+    try:
+        checkpoint = checkpoint_at(args.run, args.step) if args.step is not None else None
+    except NjfError as error:
+        parser.error(str(error))
     model = TrainedModel.load(args.run, checkpoint)
     dataset = args.dataset or Path(model.meta["dataset"])
     evaluator = sim_evaluator(parser, model, dataset, "test")

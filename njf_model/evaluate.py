@@ -30,6 +30,7 @@ from njf_data.errors import NjfError
 from njf_data.shards import ShardDataset, ShardIndex, TrainingTuple
 from njf_data.shards import resample
 from njf_model.inference import TrainedModel, image_pixels
+from njf_model.train import checkpoint_at
 
 METRICS_SCHEMA = "metrics.schema.json"
 SWEEP_RATIOS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
@@ -365,12 +366,7 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
     its dataset; returns the metrics document (metrics.schema.json)."""
     options = options or EvalOptions()
     run = Path(run)
-    checkpoint = None
-    if checkpoint_step is not None:
-        checkpoint = run / "checkpoints" / f"step-{checkpoint_step:06d}.pt"
-        if not checkpoint.is_file():
-            saved = sorted(p.stem.removeprefix("step-").lstrip("0") for p in (run / "checkpoints").glob("step-*.pt"))
-            raise NjfError(f"{run} has no checkpoint saved at step {checkpoint_step}; saved: {', '.join(saved) or 'none'}")
+    checkpoint = checkpoint_at(run, checkpoint_step) if checkpoint_step is not None else None
     model = TrainedModel.load(run, checkpoint)
     dataset_root = Path(dataset_root or model.meta["dataset"])
     evaluator = Evaluator(model, dataset_root, options)

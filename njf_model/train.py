@@ -149,14 +149,27 @@ def _make_optimizer(field: NeuralJacobianField, config: TrainConfig, step: int):
     return optimizer, scheduler, jacobian_phase
 
 
+def _checkpoint_path(run: Path, step: int) -> Path:
+    return run / "checkpoints" / f"step-{step:06d}.pt"
+
+
 def _save_checkpoint(run: Path, state: dict) -> Path:
     folder = run / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"step-{state['step']:06d}.pt"
+    path = _checkpoint_path(run, state["step"])
     partial = path.with_suffix(".pt.partial")
     torch.save(state, partial)
     os.replace(partial, path)
     write_json_atomic(folder / "latest.json", {"step": state["step"], "file": path.name})
+    return path
+
+
+def checkpoint_at(run: Path, step: int) -> Path:
+    """The checkpoint saved at ``step``; a one-line error naming the saved steps if there is none."""
+    path = _checkpoint_path(run, step)
+    if not path.is_file():
+        saved = sorted(p.stem.removeprefix("step-").lstrip("0") for p in (run / "checkpoints").glob("step-*.pt"))
+        raise NjfError(f"{run} has no checkpoint saved at step {step}; saved: {', '.join(saved) or 'none'}")
     return path
 
 
