@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
 from njf_data.errors import NjfError  # noqa: E402
-from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples  # noqa: E402
+from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, valid_depth  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 from njf_model.train import checkpoint_at  # noqa: E402
 
@@ -73,15 +73,16 @@ def main() -> None:
         for i in range(len(sample.camera_ids)):
             encoding = evaluator.encode(model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
             depth, _ = evaluator.render(encoding, sample.K[i], sample.world_from_camera[i])
-            reference = truth["depth"][i]
-            valid = truth["robot"][i] & (reference > 0) & (reference <= model.far)
-            for name, where in regions(truth["robot"][i], reference).items():
+            robot, reference = truth["robot"][i], truth["depth"][i]
+            valid = valid_depth(reference, robot, model.far)
+            for name, where in regions(robot, reference).items():
                 signed[name].append((depth - reference)[where & valid] * 1000.0)
-    errors = {name: np.abs(np.concatenate(values)) for name, values in signed.items()}
-    pooled = np.concatenate(list(errors.values()))
+    signed_mm = {name: np.concatenate(values) for name, values in signed.items()}
+    pooled = np.abs(np.concatenate(list(signed_mm.values())))
     result = {}
     for name in REGIONS:
-        error, sign = errors[name], np.concatenate(signed[name])
+        sign = signed_mm[name]
+        error = np.abs(sign)
         large = error > LARGE_MM
         result[name] = {"pixel_share": float(error.size / pooled.size), "error_share": float(error.sum() / pooled.sum()),
                         "mean_mm": float(error.mean()), "median_mm": float(np.median(error)),

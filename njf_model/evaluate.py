@@ -49,12 +49,17 @@ class EvalOptions:
 
 # --- error measures (one rendered image) -------------------------------------------------------
 
+def valid_depth(reference: np.ndarray, where: np.ndarray, far: float) -> np.ndarray:
+    """The ``where`` pixels whose reference depth is measured and within the far bound."""
+    return where & (reference > 0) & (reference <= far)
+
+
 def depth_error_mm(predicted: np.ndarray, reference: np.ndarray, where: np.ndarray, far: float,
                    statistic=np.mean) -> float:
     """Mean (or ``statistic``, e.g. np.median) |predicted - reference| in mm over ``where`` pixels
     with a valid reference (NaN if none). The mean is carried by a few silhouette and
     self-occlusion pixels, the median by the rest."""
-    valid = where & (reference > 0) & (reference <= far)
+    valid = valid_depth(reference, where, far)
     return float(statistic(np.abs(predicted - reference)[valid]) * 1000.0) if valid.any() else float("nan")
 
 
