@@ -58,6 +58,8 @@ class TrainConfig:
     depth_loss: str = "absolute"  # rendered depth against measured: "absolute", or "squared" (the paper's L2)
     flow_weight: float = 0.1
     empty_weight: float = 1.0  # opacity of rays whose measured surface lies beyond the robot box
+    free_space_weight: float = 0.0  # compositing weight in front of a training ray's measured depth (losses.py)
+    free_space_margin_m: float = 0.015  # how far before the measured depth that space counts as free
     input_depth_weight: float = 1.0  # the encoder's depth estimate against the input view's measured depth
     jacobian_phase_start: int | None = None  # from this step on, train only the Jacobian head on the flow loss
     background_probability: float = 0.5

@@ -34,6 +34,8 @@ class LossWeights:
     input_depth: float = 1.0  # per 10 cm of absolute error
     empty: float = 1.0  # per unit of opacity rendered by rays that should see nothing
     depth_loss: str = "absolute"  # how a rendered depth error counts: "absolute", or "squared" (the paper's L2)
+    free_space: float = 0.0  # per unit of compositing weight placed before a ray's measured surface
+    free_space_margin_m: float = 0.015  # how far before the measured depth the space counts as free
 
     def __post_init__(self):
         if self.depth_loss not in DEPTH_LOSSES:
@@ -54,10 +56,16 @@ def _masked_mean(values: Tensor, valid: Tensor) -> Tensor:
 
 
 def rendering_losses(outputs: RenderOutputs, targets: RayTargets, weights: LossWeights) -> dict[str, Tensor]:
-    """{'rgb', 'depth', 'flow', 'empty', 'total'}; the flow term is 0 when nothing was rendered for it.
+    """{'rgb', 'depth', 'flow', 'empty', 'free_space', 'total'}; the flow term is 0 when nothing was
+    rendered for it.
 
     Colour is supervised only on rays that should hit something: what an empty ray sees lies
     outside the sampled stretch, so the field is asked to render nothing there instead.
+
+    The free-space term is the weight a ray with a measured depth d composites from samples
+    closer than d minus a margin: a depth camera says that space is empty. The depth loss
+    alone cannot say so: a ray whose weight sits partly in front of the surface and partly
+    behind it can still render the right expected depth.
     """
     hits = torch.ones_like(targets.depth, dtype=torch.bool) if targets.empty is None else ~targets.empty
     rgb = _masked_mean(((outputs.rgb - targets.rgb) ** 2).sum(-1), hits)
@@ -69,8 +77,13 @@ def rendering_losses(outputs: RenderOutputs, targets: RayTargets, weights: LossW
         flow = torch.zeros(())
     else:
         flow = _masked_mean(((outputs.flow - torch.nan_to_num(targets.flow)) ** 2).sum(-1), targets.flow_valid)
-    total = weights.rgb * rgb + weights.depth * depth + weights.flow * flow + weights.empty * empty
-    return {"rgb": rgb, "depth": depth, "flow": flow, "empty": empty, "total": total}
+    free_space = torch.zeros(())
+    if outputs.sample_weights is not None:
+        before = outputs.sample_depths < (targets.depth - weights.free_space_margin_m)[..., None]
+        free_space = _masked_mean((outputs.sample_weights * before).sum(-1), targets.depth_valid)
+    total = (weights.rgb * rgb + weights.depth * depth + weights.flow * flow + weights.empty * empty
+             + weights.free_space * free_space)
+    return {"rgb": rgb, "depth": depth, "flow": flow, "empty": empty, "free_space": free_space, "total": total}
 
 
 def input_depth_loss(estimate: Float[Tensor, "B H W"], measured: Float[Tensor, "B H W"], robot: Bool[Tensor, "B H W"],

@@ -39,6 +39,8 @@ class RenderOutputs:
     flow: Float[Tensor, "B R 2"] | None
     surface: Float[Tensor, "B R 3"]  # the expected surface point (world)
     jacobian: Float[Tensor, "B R 3 n"]  # composited Jacobian at the surface (world)
+    sample_depths: Float[Tensor, "B R S"] | None = None  # where each ray was sampled (z-depth)
+    sample_weights: Float[Tensor, "B R S"] | None = None  # and the compositing weight of each sample
 
 
 def _per_ray(value: float | Tensor, shape: tuple[int, int]) -> Tensor:
@@ -141,7 +143,7 @@ def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tenso
         before, _ = project(moving, target_K, target_world_from_camera)
         after, _ = project(moved, target_K, target_world_from_camera)
         flow = after - before
-    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian)
+    return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian, depths, weights)
 
 
 def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, near: float | Tensor,

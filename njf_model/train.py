@@ -229,9 +229,10 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                                **box_corners, **asdict(config.model))
     torch.manual_seed(config.seed)
     field = NeuralJacobianField(field_config)
-    step_module = TrainingStep(field, LossWeights(config.rgb_weight, config.depth_weight, config.flow_weight,
-                                                     config.input_depth_weight, config.empty_weight,
-                                                     config.depth_loss))
+    step_module = TrainingStep(field, LossWeights(
+        rgb=config.rgb_weight, depth=config.depth_weight, flow=config.flow_weight,
+        input_depth=config.input_depth_weight, empty=config.empty_weight, depth_loss=config.depth_loss,
+        free_space=config.free_space_weight, free_space_margin_m=config.free_space_margin_m))
     model = torch.nn.parallel.DistributedDataParallel(step_module) if world > 1 else step_module
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     start, epoch, position = 0, 0, 0

@@ -232,6 +232,27 @@ def test_the_depth_loss_is_squared_or_absolute_in_units_of_ten_centimetres() -> 
     assert absolute.item() == pytest.approx((0.0 + 2.0) / 2)
 
 
+def test_the_free_space_term_counts_the_weight_in_front_of_the_measured_depth() -> None:
+    from njf_model.losses import LossWeights, RayTargets, rendering_losses
+    from njf_model.render import RenderOutputs
+
+    # Two rays measured at 1.0 m, samples at 0.90, 0.99, 1.00 and 1.10 m; a third ray has no depth.
+    sample_depths = torch.tensor([[0.90, 0.99, 1.00, 1.10]]).expand(3, 4)[None]
+    sample_weights = torch.tensor([[[0.3, 0.2, 0.4, 0.1], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0]]])
+    outputs = RenderOutputs(rgb=torch.zeros(1, 3, 3), depth=torch.ones(1, 3), opacity=torch.ones(1, 3), flow=None,
+                            surface=torch.zeros(1, 3, 3), jacobian=torch.zeros(1, 3, 3, 2),
+                            sample_depths=sample_depths, sample_weights=sample_weights)
+    targets = RayTargets(rgb=torch.zeros(1, 3, 3), depth=torch.ones(1, 3), depth_valid=torch.tensor([[True, True, False]]),
+                         flow=torch.zeros(1, 3, 2), flow_valid=torch.zeros(1, 3, dtype=torch.bool))
+    # Margin 1.5 cm: only the 0.90 m sample lies in free space (0.3 on the first ray, 0 on the second).
+    losses = rendering_losses(outputs, targets, LossWeights(free_space=2.0, free_space_margin_m=0.015))
+    assert losses["free_space"].item() == pytest.approx(0.3 / 2)
+    plain = rendering_losses(outputs, targets, LossWeights())
+    assert (losses["total"] - plain["total"]).item() == pytest.approx(2.0 * 0.3 / 2)
+    # A wider margin frees less: at 15 cm nothing is counted.
+    assert rendering_losses(outputs, targets, LossWeights(free_space_margin_m=0.15))["free_space"].item() == 0.0
+
+
 def test_nan_loss_stops_with_a_clear_message(shards: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     import njf_model.train as train_module
 
