@@ -19,7 +19,7 @@ from njf_data.errors import NjfError
 @dataclass
 class ModelConfig:
     feature_dim: int = 64
-    encoder_widths: tuple[int, int, int] = (32, 64, 128)
+    encoder_widths: tuple[int, ...] = (32, 64, 128)  # channels of each stride-2 stage
     width: int = 96
     layers: int = 4
     frequencies: int = 6

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from njf_data.errors import NjfError
 from njf_model.shapes import Float, Tensor, UInt8, shaped
 
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.25
@@ -27,15 +28,30 @@ def _block(channels_in: int, channels_out: int, stride: int) -> nn.Sequential:
     )
 
 
+def checked_widths(widths) -> tuple[int, ...]:
+    """The stages' channels as a tuple, or a clear error: GroupNorm splits each into 8 groups."""
+    widths = tuple(widths)
+    if not widths or any(w <= 0 or w % 8 for w in widths):
+        raise NjfError(f"model.encoder_widths={list(widths)}: give one or more positive multiples of 8 "
+                       "(the channels of each stage), e.g. [32,64,128]")
+    return widths
+
+
 class ImageEncoder(nn.Module):
-    """(B, H, W, 3) uint8 images -> (B, F, H/2, W/2) features."""
+    """(B, H, W, 3) uint8 images -> (B, F, H/2, W/2) features.
+
+    One stride-2 stage per entry of ``widths`` (its channels). Each stage widens what a feature
+    sees: three stages see about 43 pixels of the input, four about 91. A link's depth depends
+    on the pose of the links before it, which a small window does not show.
+    """
 
     downsampling = 2
 
-    def __init__(self, feature_dim: int = 64, widths: tuple[int, int, int] = (32, 64, 128)):
+    def __init__(self, feature_dim: int = 64, widths: tuple[int, ...] = (32, 64, 128)):
         super().__init__()
-        self.stages = nn.ModuleList([_block(3, widths[0], 2), _block(widths[0], widths[1], 2),
-                                     _block(widths[1], widths[2], 2)])
+        widths = checked_widths(widths)
+        inputs = (3,) + widths[:-1]
+        self.stages = nn.ModuleList([_block(c_in, c_out, 2) for c_in, c_out in zip(inputs, widths)])
         self.mix = nn.Conv2d(sum(widths), feature_dim, 1)
         self.feature_dim = feature_dim
 

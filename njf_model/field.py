@@ -47,7 +47,7 @@ BEFORE_SETTINGS_EXISTED = {"jacobian": "samples", "feature_skip": True, "input_c
 class FieldConfig:
     n_commands: int
     feature_dim: int = _ARCHITECTURE.feature_dim
-    encoder_widths: tuple[int, int, int] = _ARCHITECTURE.encoder_widths
+    encoder_widths: tuple[int, ...] = _ARCHITECTURE.encoder_widths
     width: int = _ARCHITECTURE.width
     layers: int = _ARCHITECTURE.layers
     frequencies: int = _ARCHITECTURE.frequencies

@@ -16,6 +16,7 @@ from conftest import ORACLE_SOURCES, njf, tiny_finger_shards
 from njf_data.dataset import Dataset
 from njf_data.shards import ShardIndex
 from njf_model.cameras import pixel_rays, project
+from njf_model.encoder import ImageEncoder
 from njf_model.field import FieldOutputs
 from njf_model.inference import TrainedModel
 from njf_model.render import render_rays, stratified_depths
@@ -208,6 +209,33 @@ def test_an_unknown_jacobian_form_is_refused(shards: Path, tmp_path: Path, capsy
                "--quiet") == 1
     assert "model.jacobian='dense': use 'surface'" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_encoder_widths_must_be_multiples_of_eight(shards: Path, tmp_path: Path, capsys) -> None:
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set",
+               "model.encoder_widths=[8,12]", "--quiet") == 1
+    assert "model.encoder_widths=[8, 12]: give one or more positive multiples of 8" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_each_encoder_stage_widens_what_a_feature_sees() -> None:
+    """A fourth stage keeps the half-resolution volume and lets a feature see twice as far: a pixel changed
+    36 px away reaches the centre's feature through four stages and not through three. (GroupNorm's
+    statistics span the whole image, so they are taken out to see the convolutions' reach alone.)"""
+    torch.manual_seed(0)
+    image = torch.randint(0, 256, (1, 128, 128, 3), dtype=torch.uint8)
+    moved = image.clone()
+    moved[0, 64, 64 + 36] = 255 - moved[0, 64, 64 + 36]
+    for widths, reaches in (((8, 8, 8), False), ((8, 8, 8, 8), True)):
+        encoder = ImageEncoder(8, widths).eval()
+        for stage in encoder.stages:
+            for i, layer in enumerate(stage):
+                if isinstance(layer, torch.nn.GroupNorm):
+                    stage[i] = torch.nn.Identity()
+        with torch.no_grad():
+            before, after = encoder(image), encoder(moved)
+        assert before.shape == (1, 8, 64, 64)
+        assert bool((before[0, :, 32, 32] != after[0, :, 32, 32]).any()) == reaches, widths
 
 
 def test_an_unknown_depth_loss_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
