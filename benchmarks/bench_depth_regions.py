@@ -7,7 +7,9 @@ Each held-out sample is encoded from each of its cameras and rendered into that 
 one region: `silhouette` (a 4-neighbour is off the robot), `depth_edge` (a 4-neighbour on the robot
 lies over 2 cm away in depth: one link in front of another) or `interior`. Per region: its share of
 the pixels and of the summed error, mean and median |error| in mm, the share over 20 mm, and of
-those how many the model put behind the truth (the rest are in front of it). Pixels are pooled over
+those how many the model put behind the truth (the rest are in front of it). The same robot pixels
+are also split by the robot body the sim drew there (`links`: share of pixels and of the error, mean
+and median mm), since a link's depth depends on the pose of every link before it. Pixels are pooled over
 all images, so the overall mean differs a little from eval-depth-flow's mean of per-image means.
 Prints JSON naming the machine. Evaluation only: sim ground truth.
 """
@@ -68,8 +70,10 @@ def main() -> None:
     if not evaluator.has_truth:
         sys.exit(f"error: {args.dataset} has no sim ground truth (groundtruth/); use a capture from `njf capture sim`")
     signed: dict[str, list[np.ndarray]] = {name: [] for name in REGIONS}
+    by_link: dict[str, list[np.ndarray]] = {}
     for sample in evaluation_samples(evaluator.folder, "test", args.samples):
-        truth = evaluator.truth(sample.episode).observation(sample.step)
+        episode_truth = evaluator.truth(sample.episode)
+        truth = episode_truth.observation(sample.step)
         for i in range(len(sample.camera_ids)):
             encoding = evaluator.encode(model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
             depth, _ = evaluator.render(encoding, sample.K[i], sample.world_from_camera[i])
@@ -77,6 +81,9 @@ def main() -> None:
             valid = valid_depth(reference, robot, model.far)
             for name, where in regions(robot, reference).items():
                 signed[name].append((depth - reference)[where & valid] * 1000.0)
+            body = truth["body"][i]
+            for index, link in enumerate(episode_truth.body_names):
+                by_link.setdefault(link, []).append(np.abs(depth - reference)[robot & valid & (body == index)] * 1000.0)
     signed_mm = {name: np.concatenate(values) for name, values in signed.items()}
     pooled = np.abs(np.concatenate(list(signed_mm.values())))
     result = {}
@@ -88,13 +95,19 @@ def main() -> None:
                         "mean_mm": float(error.mean()), "median_mm": float(np.median(error)),
                         "share_over_20mm": float(large.mean()),
                         "behind_truth_share_of_over_20mm": float((sign[large] > 0).mean()) if large.any() else None}
+    links = {}
+    for link, values in by_link.items():
+        error = np.concatenate(values)
+        if error.size:
+            links[link] = {"pixel_share": float(error.size / pooled.size), "error_share": float(error.sum() / pooled.sum()),
+                           "mean_mm": float(error.mean()), "median_mm": float(np.median(error))}
     worst = np.sort(pooled)[int(0.95 * pooled.size):]
     print(json.dumps({"benchmark": "depth_regions", "machine": machine(),
                       "command": "python benchmarks/bench_depth_regions.py " + " ".join(sys.argv[1:]),
                       "run": str(args.run), "checkpoint_step": model.step, "dataset": str(args.dataset),
                       "samples": args.samples, "robot_pixels": int(pooled.size), "mean_mm": float(pooled.mean()),
                       "median_mm": float(np.median(pooled)), "worst_5pct_error_share": float(worst.sum() / pooled.sum()),
-                      "regions": result}, indent=1))
+                      "regions": result, "links": links}, indent=1))
 
 
 if __name__ == "__main__":

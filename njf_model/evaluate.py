@@ -95,8 +95,9 @@ class EpisodeTruth:
         self._cached: tuple = (None, None)
 
     def observation(self, step: int) -> dict:
-        """Per camera (in ``camera_ids`` order): clean depth, robot mask, flow (NaN where occluded),
-        at the training resolution; and the clean depth at capture resolution."""
+        """Per camera (in ``camera_ids`` order): clean depth, robot mask, the robot body at each pixel
+        (an index into ``body_names``, -1 off the robot), flow (NaN where occluded), at the training
+        resolution; and the clean depth at capture resolution."""
         if self._cached[0] != step:
             self._cached = (step, self._observation(step))
         return self._cached[1]
@@ -105,7 +106,7 @@ class EpisodeTruth:
         with np.load(self.folder / f"obs-{step:06d}.npz") as data:
             obs = {k: data[k] for k in data.files}
         order = [list(obs["camera_ids"]).index(c) for c in self.camera_ids]
-        depth, robot, flow = [], [], []
+        depth, robot, body, flow = [], [], [], []
         for c in order:
             exact = obs["flow"][c].astype(np.float32)
             exact[obs["occluded"][c]] = np.nan
@@ -113,9 +114,15 @@ class EpisodeTruth:
             # the robot's own depth at a robot pixel, as the shards have it (resample.resize_depth)
             depth.append(resample.resize_depth(obs["depth"][c], self.size, regions=on_robot))
             robot.append(resample.resize_nearest(on_robot, self.size))
+            body.append(resample.resize_nearest(obs["segmentation"][c], self.size))
             flow.append(resample.resize_flow(exact, self.size))
-        return {"depth": np.stack(depth), "robot": np.stack(robot), "flow": np.stack(flow),
+        return {"depth": np.stack(depth), "robot": np.stack(robot), "body": np.stack(body), "flow": np.stack(flow),
                 "capture_depth": obs["depth"][order]}
+
+    @property
+    def body_names(self) -> list[str]:
+        """The robot's bodies, in the order the ``body`` images index them."""
+        return [str(name) for name in self.state["body_names"]]
 
     def marker_jacobians(self, step: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(markers (M, 3) world at observation ``step``, GT Jacobians (M, 3, n)) if measured there."""

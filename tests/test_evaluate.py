@@ -144,6 +144,22 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
     assert first["relative_frobenius"] == pytest.approx(relative.tolist(), rel=1e-3)
 
 
+def test_ground_truth_names_the_robot_body_at_each_robot_pixel(run: Path) -> None:
+    from njf_model.evaluate import EpisodeTruth
+
+    root = Path(json.loads((run / "model.json").read_text())["dataset"])
+    sample = evaluation_samples(root / "shards", "test", 1)[0]
+    truth = EpisodeTruth(root, sample.episode, sample.camera_ids, SIZE)
+    observed = truth.observation(sample.step)
+    mine = _truth(root, sample.episode, sample.step)
+    names = truth.body_names
+    assert len(names) >= 2 and len(set(names)) == len(names)
+    # the body image and the robot mask agree pixel for pixel, and more than one link is seen
+    assert np.array_equal(observed["body"] >= 0, np.stack(mine["robot"]))
+    assert observed["body"].max() < len(names)
+    assert len(np.unique(observed["body"][observed["body"] >= 0])) >= 2
+
+
 def test_occlusion_sweep_at_ratio_zero_equals_the_plain_evaluation(run: Path, tmp_path: Path) -> None:
     options = EvalOptions(views="input", max_samples=1, occlusion_ratios=(0.0, 0.5))
     document = evaluate(run, options=options)
