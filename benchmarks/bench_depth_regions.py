@@ -79,11 +79,12 @@ def main() -> None:
             depth, _ = evaluator.render(encoding, sample.K[i], sample.world_from_camera[i])
             robot, reference = truth["robot"][i], truth["depth"][i]
             valid = valid_depth(reference, robot, model.far)
+            signed_error_mm = (depth - reference) * 1000.0
             for name, where in regions(robot, reference).items():
-                signed[name].append((depth - reference)[where & valid] * 1000.0)
+                signed[name].append(signed_error_mm[where & valid])
             body = truth["body"][i]
             for index, link in enumerate(episode_truth.body_names):
-                by_link.setdefault(link, []).append(np.abs(depth - reference)[robot & valid & (body == index)] * 1000.0)
+                by_link.setdefault(link, []).append(np.abs(signed_error_mm[valid & (body == index)]))
     signed_mm = {name: np.concatenate(values) for name, values in signed.items()}
     pooled = np.abs(np.concatenate(list(signed_mm.values())))
     result = {}
