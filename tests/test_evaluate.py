@@ -13,7 +13,7 @@ from conftest import njf, tiny_finger_shards
 from njf_data.jsonio import validate
 from njf_data.shards import ShardIndex
 from njf_data.shards import resample
-from njf_model.evaluate import EvalOptions, black_patches, evaluate, evaluation_samples
+from njf_model.evaluate import EpisodeTruth, EvalOptions, black_patches, evaluate, evaluation_samples
 from njf_model.evaluate_report import write_report
 from njf_model.inference import TrainedModel, image_pixels
 from njf_model.visualize import LEGEND_HEIGHT, panel_scale
@@ -145,8 +145,6 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
 
 
 def test_ground_truth_names_the_robot_body_at_each_robot_pixel(run: Path) -> None:
-    from njf_model.evaluate import EpisodeTruth
-
     root = Path(json.loads((run / "model.json").read_text())["dataset"])
     sample = evaluation_samples(root / "shards", "test", 1)[0]
     truth = EpisodeTruth(root, sample.episode, sample.camera_ids, SIZE)
