@@ -65,6 +65,7 @@ class TrainConfig:
     background_probability: float = 0.5
     patch_probability: float = 0.3
     shuffle_buffer: int = 32
+    loader_cache_mb: float = 2048  # decoded training samples kept in memory after their first epoch (0: none)
     checkpoint_every: int = 500
     log_every: int = 10
     seed: int = 0

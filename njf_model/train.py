@@ -68,7 +68,8 @@ class SampleStream:
     """Endless, resumable stream of training samples: epoch by epoch, reshuffled each epoch."""
 
     def __init__(self, folder: Path, config: TrainConfig, epoch: int = 0, position: int = 0):
-        self.dataset = ShardDataset(folder, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed)
+        self.dataset = ShardDataset(folder, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed,
+                                    cache_mb=config.loader_cache_mb)
         self.epoch, self.position = epoch, position
         self._iterator = self._start()
 

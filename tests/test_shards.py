@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from collections import Counter
 from pathlib import Path
 
@@ -127,6 +128,47 @@ def test_two_ranks_times_two_workers_see_every_sample_once(finger: Dataset, tmp_
         for batch in DataLoader(dataset, batch_size=None, num_workers=2):
             seen.append((batch["episode"], int(batch["step"])))
     assert Counter(seen) == Counter(everything) and len(seen) == len(everything)
+
+
+def _epochs(dataset: ShardDataset, epochs: int) -> list[list[TrainingTuple]]:
+    out = []
+    for epoch in range(epochs):
+        dataset.set_epoch(epoch)
+        out.append(list(dataset))
+    return out
+
+
+def test_a_cached_epoch_streams_the_same_samples_in_the_same_order_from_memory(finger: Dataset,
+                                                                                tmp_path: Path) -> None:
+    folder = tmp_path / "shards"
+    shutil.copytree(finger.path("shards"), folder)
+    reference = _epochs(ShardDataset(folder, "train", shuffle_buffer=3, seed=1, as_tensors=False), 3)
+    assert [s.key for s in reference[0]] != [s.key for s in reference[1]]  # epochs are reshuffled
+
+    cached = ShardDataset(folder, "train", shuffle_buffer=3, seed=1, as_tensors=False, cache_mb=100)
+    first = _epochs(cached, 1)[0]
+    for tar in folder.glob("*.tar"):  # later epochs must not need the files any more
+        tar.unlink()
+    cached.set_epoch(1)
+    second = list(cached)
+    cached.set_epoch(2)
+    third = list(cached)
+    for expected, got in zip(reference, (first, second, third)):
+        assert [s.key for s in got] == [s.key for s in expected]
+        for a, b in zip(expected, got):
+            assert_same(a, b)
+
+
+def test_a_cache_smaller_than_the_split_keeps_whole_shards_and_reads_the_rest(finger: Dataset) -> None:
+    folder = finger.path("shards")
+    reference = _epochs(ShardDataset(folder, "train", shuffle_buffer=3, seed=1, as_tensors=False), 2)
+    sample_mb = sum(v.nbytes for v in vars(reference[0][0]).values() if isinstance(v, np.ndarray)) / 2 ** 20
+    per_shard = ShardIndex.open(folder).shards("train")[0]["samples"]
+    partial = ShardDataset(folder, "train", shuffle_buffer=3, seed=1, as_tensors=False,
+                           cache_mb=1.5 * per_shard * sample_mb)
+    got = _epochs(partial, 2)
+    assert len(partial._cache) == 1  # one shard fits, the next does not
+    assert [[s.key for s in epoch] for epoch in got] == [[s.key for s in epoch] for epoch in reference]
 
 
 def test_loader_tensors_have_documented_shapes(finger: Dataset) -> None:

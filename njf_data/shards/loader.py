@@ -17,7 +17,9 @@ unknown; ``mask`` bool (C, H, W); ``K`` float32 (C, 3, 3); ``world_from_camera``
 Shards are split across DDP ranks and DataLoader workers so that every sample is seen
 exactly once per epoch: whole shards round-robin when there are at least as many shards as
 readers, otherwise every reader scans every shard and keeps every k-th sample. Memory is
-bounded by the shuffle buffer, whatever the dataset's size.
+bounded by the shuffle buffer, whatever the dataset's size, plus ``cache_mb``: with it, a
+reader keeps the decoded samples of whole shards, as many as fit, and later epochs take those
+from memory in the same order (decoding the PNGs is most of a sample's reading time).
 """
 
 from __future__ import annotations
@@ -98,8 +100,11 @@ class ShardDataset(IterableDataset):
 
     def __init__(self, folder: Path | str, split: str = "train", *, shuffle_buffer: int = 0, seed: int = 0,
                  verify: bool = True, rank: int | None = None, world_size: int | None = None,
-                 as_tensors: bool = True):
+                 as_tensors: bool = True, cache_mb: float = 0):
         self.index = ShardIndex.open(folder)
+        self.cache_bytes = int(cache_mb * 2 ** 20)
+        self._cache: dict[int, list[TrainingTuple]] = {}  # shard number -> this reader's samples of it
+        self._cached_bytes = 0
         self.split, self.shuffle_buffer, self.seed, self.verify = split, shuffle_buffer, seed, verify
         self.rank, self.world_size, self.as_tensors = rank, world_size, as_tensors
         self.epoch = 0
@@ -124,13 +129,26 @@ class ShardDataset(IterableDataset):
             shard = self._shards[shard_number]
             if whole_shards and n % readers != slot:
                 continue
+            if shard_number in self._cache:
+                yield from self._cache[shard_number]
+                position += shard["samples"]
+                continue
             path = self.index.folder / shard["file"]
             if self.verify:
                 verify_shard(path, shard["sha256"], shard["bytes"])
+            kept, kept_bytes = [], 0
             for sample in read_shard(path, shard["samples"]):
                 if whole_shards or position % readers == slot:
+                    if kept is not None:
+                        kept.append(sample)
+                        kept_bytes += _nbytes(sample)
+                        if self._cached_bytes + kept_bytes > self.cache_bytes:
+                            kept = None  # this shard does not fit: read it from disk every epoch
                     yield sample
                 position += 1
+            if kept is not None:
+                self._cache[shard_number] = kept
+                self._cached_bytes += kept_bytes
 
     def __iter__(self) -> Iterator:
         slot, _ = _reader_slot(self.rank, self.world_size)
@@ -139,6 +157,10 @@ class ShardDataset(IterableDataset):
             samples = _shuffled(samples, self.shuffle_buffer, random.Random(f"{self.seed}/{self.epoch}/{slot}"))
         for sample in samples:
             yield to_tensors(sample) if self.as_tensors else sample
+
+
+def _nbytes(sample: TrainingTuple) -> int:
+    return sum(value.nbytes for value in vars(sample).values() if isinstance(value, np.ndarray))
 
 
 def _shuffled(samples: Iterator, size: int, rng: random.Random) -> Iterator:
