@@ -6,12 +6,20 @@ import os
 import platform
 
 
+# The vector instruction sets that decide much of torch's CPU speed. The development VM has come as an
+# Intel Xeon and as an AMD EPYC (AVX2, no AVX-512) under the same name: speeds compare only within one.
+SIMD_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile")
+
+
 def machine() -> dict:
-    cpu = platform.processor() or ""
+    cpu, flags = platform.processor() or "", set()
     try:
         with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+            lines = f.read().splitlines()
+        cpu = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), cpu)
+        flags = set(next((line.split(":", 1)[1].split() for line in lines if line.startswith("flags")), []))
     except OSError:
         pass
-    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
+            "simd": [flag for flag in SIMD_FLAGS if flag in flags], "python": platform.python_version(),
             "system": f"{platform.system()} {platform.release()}"}
