@@ -215,10 +215,10 @@ class NeuralJacobianField(nn.Module):
         sampled = _sample_volume(encoding.jacobian_features, encoding, camera_points)
         first = self.jacobian_network.point_input(positional_encoding(self._centred(points, camera_points),
                                                                       c.frequencies))
-        from_features, *estimate = sampled.split([c.jacobian_hidden] + ([1] if c.depth_prior else []), -1)
-        first = first + from_features
+        groups = sampled.split(_channel_groups([c.jacobian_hidden], c), -1)
+        first = first + groups[0]
         if c.depth_prior:
-            first = first + self.jacobian_network.offset_input(self._offset_encoding(camera_points, estimate[0]))
+            first = first + self.jacobian_network.offset_input(self._offset_encoding(camera_points, groups[-1]))
         jacobian = self.jacobian_network(first).unflatten(-1, (3, c.n_commands)) * c.jacobian_scale_m
         if c.coordinates == "world":
             return jacobian
@@ -229,12 +229,12 @@ class NeuralJacobianField(nn.Module):
         c = self.config
         camera_points = to_camera(points, encoding.world_from_camera)
         sampled = _sample_volume(encoding.features, encoding, camera_points)
-        from_features, *rest = sampled.split(_volume_channels(c), -1)
-        skip = rest.pop(0) if c.feature_skip else None
+        groups = sampled.split(_channel_groups([c.width] * (2 if c.feature_skip else 1), c), -1)
+        skip = groups[1] if c.feature_skip else None
         first = self.point_input(positional_encoding(self._centred(points, camera_points), c.frequencies))
-        first = first + from_features
+        first = first + groups[0]
         if c.depth_prior:
-            first = first + self.offset_input(self._offset_encoding(camera_points, rest[0]))
+            first = first + self.offset_input(self._offset_encoding(camera_points, groups[-1]))
         h = F.relu(first)
         skip_at = len(self.trunk) // 2
         for i, layer in enumerate(self.trunk):
@@ -284,9 +284,10 @@ class EncodedField:
         return self.field.query_jacobian(self.encoding, points)
 
 
-def _volume_channels(c: FieldConfig) -> list[int]:
-    """The channel groups of the encoded volume: features, the skip's (if any), the depth estimate (if any)."""
-    return [c.width] * (2 if c.feature_skip else 1) + ([1] if c.depth_prior else [])
+def _channel_groups(features: list[int], c: FieldConfig) -> list[int]:
+    """The channel groups of an encoded volume (see :meth:`NeuralJacobianField.encode`): its feature
+    groups, then the depth estimate's one channel when the model has the depth prior."""
+    return features + ([1] if c.depth_prior else [])
 
 
 def _sample_volume(volume: Tensor, encoding: Encoding, camera_points: Tensor) -> Tensor:
@@ -299,6 +300,7 @@ def _sample_volume(volume: Tensor, encoding: Encoding, camera_points: Tensor) ->
     # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
     grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
     sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    # (B, C, N) -> (B, N, C) as views: taking channels by slicing instead would make autograd fill
-    # and copy a zero gradient of the whole sample volume per slice; split's backward is one cat.
+    # (B, C, N) -> (B, N, C) as views. squeeze rather than [..., 0], and callers split the channels
+    # rather than slice them: a select or a slice makes autograd fill and copy a zero gradient of the
+    # whole sampled volume, split's backward is one cat.
     return sampled.squeeze(-1).transpose(1, 2)
