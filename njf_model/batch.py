@@ -35,6 +35,7 @@ class StepBatch:
     delta: torch.Tensor  # (B, n)
     targets: RayTargets
     anchors: torch.Tensor  # (B, R, 3) the measured surface point of each ray (world; NaN where none is known)
+    hit: torch.Tensor  # (B, R) bool: the ray crosses the robot box (all True without one); the others see nothing
 
 
 def collate(samples: list[dict]) -> dict:
@@ -119,7 +120,7 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     def at_pixels(images: torch.Tensor) -> torch.Tensor:
         return images[rows, targets][rows[:, None], y, x]
 
-    entry, exit_, _ = ray_bounds(origins, directions, box, near, far)
+    entry, exit_, hit = ray_bounds(origins, directions, box, near, far)
     depth = at_pixels(batch["depth"])
     flow = at_pixels(batch["flow"])
     inside = (depth >= entry - depth_sigma) & (depth <= exit_ + depth_sigma)
@@ -135,4 +136,4 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     return StepBatch(input_images, input_K, batch["world_from_camera"][rows, inputs],
                      batch["depth"][rows, inputs], batch["mask"][rows, inputs], origins,
                      directions, torch.sort(sample_depths, -1).values, exit_, target_K, target_pose, batch["delta"],
-                     ray_targets, anchors)
+                     ray_targets, anchors, hit)

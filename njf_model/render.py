@@ -146,6 +146,52 @@ def render_rays(query: Query, origins: Tensor, directions: Tensor, depths: Tenso
     return RenderOutputs(rgb, depth, opacity, flow, surface, surface_jacobian, depths, weights)
 
 
+def render_rays_that_hit(query: Query, hit: Tensor, origins: Tensor, directions: Tensor, depths: Tensor, *,
+                         backdrop: Tensor, anchors: Tensor | None = None, **flow_kwargs) -> RenderOutputs:
+    """:func:`render_rays` for only the rays with ``hit`` (B, R) set, those that cross the robot box.
+
+    The others render nothing, as they do at inference (``TrainedModel.render``): opacity 0, the
+    depth of their ``backdrop``, no colour, no motion, and no samples queried. Each batch row's
+    hitting rays are gathered to the front and padded to the row with the most; the padding is
+    rendered and discarded. Training draws half its rays anywhere in the target view, and a large
+    share of those miss the box: querying the field at their samples cost a step as much as
+    useful rays do and taught it nothing.
+    """
+    if bool(hit.all()):
+        return render_rays(query, origins, directions, depths, backdrop=backdrop, anchors=anchors, **flow_kwargs)
+    batch, rays, samples = depths.shape
+    count = max(int(hit.sum(-1).max()), 1)  # at least one ray, so the loss keeps its graph
+    order = torch.argsort((~hit).to(torch.int8), dim=-1, stable=True)[:, :count]  # hitting rays first
+
+    def gathered(values: Tensor) -> Tensor:
+        index = order.reshape(batch, count, *([1] * (values.dim() - 2))).expand(batch, count, *values.shape[2:])
+        return torch.gather(values, 1, index)
+
+    rendered = render_rays(query, gathered(origins), gathered(directions), gathered(depths),
+                           backdrop=gathered(backdrop), anchors=None if anchors is None else gathered(anchors),
+                           **flow_kwargs)
+    kept = gathered(hit)  # False on the padding
+
+    def scattered(part: Tensor | None, nothing: Tensor) -> Tensor | None:
+        if part is None:
+            return None
+        keep = kept.reshape(batch, count, *([1] * (part.dim() - 2)))
+        index = order.reshape(batch, count, *([1] * (part.dim() - 2))).expand_as(part)
+        return nothing.scatter(1, index, torch.where(keep, part, gathered(nothing)))
+
+    surface = origins + backdrop[..., None] * directions
+    n = rendered.jacobian.shape[-1]
+    return RenderOutputs(
+        rgb=scattered(rendered.rgb, origins.new_zeros(batch, rays, 3)),
+        depth=scattered(rendered.depth, backdrop),
+        opacity=scattered(rendered.opacity, origins.new_zeros(batch, rays)),
+        flow=scattered(rendered.flow, origins.new_zeros(batch, rays, 2)),
+        surface=scattered(rendered.surface, surface),
+        jacobian=scattered(rendered.jacobian, origins.new_zeros(batch, rays, 3, n)),
+        sample_depths=depths,
+        sample_weights=scattered(rendered.sample_weights, depths.new_zeros(batch, rays, samples)))
+
+
 def render_coarse_to_fine(query: Query, origins: Tensor, directions: Tensor, near: float | Tensor,
                           far: float | Tensor, *, coarse: int, fine: int, **flow_kwargs) -> RenderOutputs:
     """Inference: a coarse pass without gradients places the fine samples; one pass renders all.

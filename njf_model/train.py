@@ -38,7 +38,7 @@ from njf_model.config import TRAINING_BEFORE_SETTINGS_EXISTED, TrainConfig, from
 from njf_model.encoder import checked_widths
 from njf_model.field import BEFORE_SETTINGS_EXISTED, JACOBIAN_FORMS, FieldConfig, NeuralJacobianField
 from njf_model.losses import LossWeights, input_depth_loss, rendering_losses
-from njf_model.render import render_rays
+from njf_model.render import render_rays_that_hit
 
 
 class TrainingStep(nn.Module):
@@ -50,10 +50,10 @@ class TrainingStep(nn.Module):
 
     def forward(self, batch: StepBatch) -> dict[str, torch.Tensor]:
         encoding = self.field.encode(batch.input_images, batch.input_K, batch.input_world_from_camera)
-        outputs = render_rays(self.field.bind(encoding), batch.origins, batch.directions, batch.depths,
-                              delta=batch.delta, target_K=batch.target_K,
-                              target_world_from_camera=batch.target_world_from_camera, backdrop=batch.backdrop,
-                              anchors=batch.anchors)
+        outputs = render_rays_that_hit(self.field.bind(encoding), batch.hit, batch.origins, batch.directions,
+                                       batch.depths, delta=batch.delta, target_K=batch.target_K,
+                                       target_world_from_camera=batch.target_world_from_camera,
+                                       backdrop=batch.backdrop, anchors=batch.anchors)
         losses = rendering_losses(outputs, batch.targets, self.weights)
         if encoding.depth is not None:
             seen = self.field.as_encoded
@@ -290,6 +290,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
             now = time.perf_counter()
             record = {"step": done, **{k: float(v.detach()) for k, v in losses.items()},
                       "learning_rate": scheduler.get_last_lr()[0], "jacobian_phase": jacobian_phase,
+                      "box_ray_fraction": float(batch.hit.float().mean()),  # of this step's rays, those sampled
                       "rays_per_s": rays_per_step * (done - last_log_step) / max(now - last_log, 1e-9),
                       "seconds": now - started}
             with open(run / "metrics.jsonl", "a") as f:

@@ -19,7 +19,7 @@ from njf_model.cameras import pixel_rays, project
 from njf_model.encoder import ImageEncoder
 from njf_model.field import FieldOutputs
 from njf_model.inference import TrainedModel
-from njf_model.render import render_rays, stratified_depths
+from njf_model.render import render_rays, render_rays_that_hit, stratified_depths
 
 TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_samples=10", "--set",
         "fine_samples=4", "--set", "model.width=32", "--set", "model.feature_dim=16", "--set",
@@ -103,6 +103,48 @@ def test_surface_jacobian_is_queried_once_per_ray_at_the_surface_or_the_given_an
     assert torch.allclose(out.flow, after - before, atol=1e-5)
     assert not torch.allclose(out.flow[0, 1], (project(out.surface + (J @ delta[0]), K, pose)[0]
                                                - project(out.surface, K, pose)[0])[0, 1], atol=1e-3)
+
+
+def test_rays_that_miss_the_box_are_not_sampled_and_render_nothing_while_the_others_render_as_before() -> None:
+    K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]]).expand(2, 3, 3)
+    pose = torch.eye(4).expand(2, 4, 4)
+    mixing = torch.tensor([[0.1, 0.0], [0.0, -0.2], [0.05, 0.05]])
+
+    class Wall:
+        def __init__(self):
+            self.sampled: list[int] = []  # points per query
+
+        def __call__(self, points: torch.Tensor) -> FieldOutputs:
+            self.sampled.append(points.shape[1])
+            slab = ((points[..., 2] - 1.0 - 0.1 * points[..., 0]).abs() < 0.02).float()  # a tilted wall
+            return FieldOutputs(slab * 500.0, (points[..., :, None] * 2 + 0.5).expand(*points.shape, 3)[..., 0, :]
+                                .clamp(0, 1), None)
+
+        def jacobian(self, points: torch.Tensor) -> torch.Tensor:
+            return points[..., :, None] * mixing
+
+    pixels = torch.tensor([[[3.0, 4.0], [15.0, 11.0], [28.0, 20.0], [9.0, 2.0]],
+                           [[1.0, 1.0], [30.0, 3.0], [12.0, 18.0], [20.0, 7.0]]])
+    origins, directions = pixel_rays(K, pose, pixels)
+    depths = stratified_depths(0.5, 1.5, (2, 4), 200, jitter=False)
+    backdrop = torch.full((2, 4), 1.5)
+    anchors = torch.full((2, 4, 3), torch.nan)
+    anchors[1, 2] = torch.tensor([0.01, -0.02, 1.1])
+    hit = torch.tensor([[True, False, True, False], [False, False, True, False]])
+    flow_kwargs = dict(delta=torch.tensor([[0.3, -0.2], [-0.1, 0.4]]), target_K=K, target_world_from_camera=pose)
+    everything = render_rays(Wall(), origins, directions, depths, backdrop=backdrop, anchors=anchors, **flow_kwargs)
+    query = Wall()
+    out = render_rays_that_hit(query, hit, origins, directions, depths, backdrop=backdrop, anchors=anchors,
+                               **flow_kwargs)
+    assert query.sampled == [2 * 200]  # the most hitting rays of a row (2) times their samples
+    for name in ("rgb", "depth", "opacity", "flow", "surface", "jacobian", "sample_weights"):
+        assert torch.allclose(getattr(out, name)[hit], getattr(everything, name)[hit], atol=1e-6), name
+    assert torch.all(everything.opacity[hit] > 0.99)
+    miss = ~hit
+    assert torch.all(out.opacity[miss] == 0) and torch.all(out.rgb[miss] == 0) and torch.all(out.flow[miss] == 0)
+    assert torch.all(out.jacobian[miss] == 0) and torch.all(out.sample_weights[miss] == 0)
+    assert torch.equal(out.depth[miss], backdrop[miss])
+    assert torch.allclose(out.surface[miss], (origins + 1.5 * directions)[miss])
 
 
 @pytest.mark.parametrize("form, module", [("surface", "jacobian_network"), ("samples", "jacobian_head")])
