@@ -30,12 +30,14 @@ class Timer:
 
     def __init__(self):
         self.times: list[tuple[int, float]] = []
+        self.box_ray_fractions: list[float] = []
 
     def start(self, step, end):
         pass
 
     def update(self, step, record):
         self.times.append((step, time.perf_counter()))
+        self.box_ray_fractions.append(record["box_ray_fraction"])
 
     def finish(self):
         pass
@@ -62,6 +64,9 @@ def main() -> None:
         "samples_per_ray": config.coarse_samples + config.fine_samples,
         "seconds_per_step": round((last - first) / (last_step - first_step), 4),
         "rays_per_s": round(rays / (last - first)),
+        # rays that miss the robot box render nothing and are not sampled (njf_model/render.py)
+        "box_ray_fraction": round(sum(timer.box_ray_fractions) / len(timer.box_ray_fractions), 4),
+        "box_rays_per_s": round(rays / (last - first) * sum(timer.box_ray_fractions) / len(timer.box_ray_fractions)),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
         "config": to_json(config)}, indent=2))
 
