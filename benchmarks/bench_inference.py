@@ -2,8 +2,11 @@
 
 Times the inference API (njf_model.inference.TrainedModel) as evaluation and control use it:
 one encode per input image; a whole image's rays rendered in batches, with and without flow.
-With ``--run`` a trained run is timed; otherwise a field of the default configuration with
-untrained weights (same cost) and ``--commands`` channels.
+With ``--run`` a trained run is timed on the first held-out sample of the dataset it was trained
+on (its image and camera: a made-up camera would miss the run's robot box, and rays that miss it are
+not sampled); otherwise a field of the default configuration with untrained weights (same cost),
+``--commands`` channels and a random image before a box in front of the camera. The JSON names the
+share of the image's rays that cross the box (``box_ray_fraction``): only those are sampled.
 
     PYTHONPATH=. python benchmarks/bench_inference.py [--run RUN] [--repeats 3] [--threads N]
 
@@ -28,6 +31,9 @@ import torch  # noqa: E402
 from machine import machine  # noqa: E402
 from njf_model.config import TrainConfig  # noqa: E402
 from njf_model.field import FieldConfig, NeuralJacobianField  # noqa: E402
+from njf_model.bounds import ray_bounds  # noqa: E402
+from njf_model.cameras import pixel_rays  # noqa: E402
+from njf_model.evaluate import evaluation_samples  # noqa: E402
 from njf_model.inference import TrainedModel, image_pixels  # noqa: E402
 
 
@@ -70,19 +76,29 @@ def main() -> None:
     width, height = 128, 96
     model = TrainedModel.load(args.run) if args.run else default_model(args.commands, width, height)
     width, height = model.resolution
-    rng = np.random.default_rng(0)
-    image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
-    f = 1.2 * width
-    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
-    pose = np.eye(4)
+    if args.run:
+        folder = Path(model.meta["dataset"]) / "shards"
+        if not (folder / "index.json").is_file():
+            sys.exit(f"error: {folder} holds no shards; the run's dataset must be where it was trained")
+        sample = evaluation_samples(folder, "test", 1)[0]
+        image, K, pose = model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0]
+    else:
+        rng = np.random.default_rng(0)
+        image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
+        f = 1.2 * width
+        K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+        pose = np.eye(4)
     pixels = image_pixels(width, height)
+    origins, directions = pixel_rays(torch.as_tensor(K, dtype=torch.float32)[None],
+                                     torch.as_tensor(pose, dtype=torch.float32)[None], pixels[None])
+    hit = ray_bounds(origins, directions, model.box, model.near, model.far)[2]
     delta = np.full(len(model.command_names), 0.1)
     encoding = model.encode(image, K, pose)
     result = {
         "benchmark": "inference", "machine": machine(), "threads": torch.get_num_threads(),
         "model": str(args.run) if args.run else "default config, untrained weights",
         "resolution": [width, height], "input_resolution": list(model.input_resolution),
-        "rays_per_image": width * height,
+        "rays_per_image": width * height, "box_ray_fraction": round(float(hit.float().mean()), 4),
         "samples_per_ray": model.coarse + model.fine, "commands": len(model.command_names),
         "encode_ms": timed(lambda: model.encode(image, K, pose), args.repeats),
         "render_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels), args.repeats),
