@@ -57,6 +57,7 @@ def main() -> None:
         train(args.dataset, Path(tmp) / "run", config, allow_stale=True, progress=timer)
     (first_step, first), (last_step, last) = timer.times[2], timer.times[-1]
     rays = config.batch_size * config.rays_per_image * (last_step - first_step)
+    box_ray_fraction = sum(timer.box_ray_fractions) / len(timer.box_ray_fractions)
     print(json.dumps({
         "benchmark": "train_throughput", "machine": machine(), "threads": args.threads,
         "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
@@ -65,8 +66,8 @@ def main() -> None:
         "seconds_per_step": round((last - first) / (last_step - first_step), 4),
         "rays_per_s": round(rays / (last - first)),
         # rays that miss the robot box render nothing and are not sampled (njf_model/render.py)
-        "box_ray_fraction": round(sum(timer.box_ray_fractions) / len(timer.box_ray_fractions), 4),
-        "box_rays_per_s": round(rays / (last - first) * sum(timer.box_ray_fractions) / len(timer.box_ray_fractions)),
+        "box_ray_fraction": round(box_ray_fraction, 4),
+        "box_rays_per_s": round(rays / (last - first) * box_ray_fraction),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
         "config": to_json(config)}, indent=2))
 

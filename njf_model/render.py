@@ -163,9 +163,12 @@ def render_rays_that_hit(query: Query, hit: Tensor, origins: Tensor, directions:
     count = max(int(hit.sum(-1).max()), 1)  # at least one ray, so the loss keeps its graph
     order = torch.argsort((~hit).to(torch.int8), dim=-1, stable=True)[:, :count]  # hitting rays first
 
+    def per_ray(values: Tensor, per_row: Tensor) -> Tensor:
+        """``per_row`` (B, count) broadcast over the trailing dimensions of ``values`` (B, ·, ...)."""
+        return per_row.reshape(batch, count, *([1] * (values.dim() - 2))).expand(batch, count, *values.shape[2:])
+
     def gathered(values: Tensor) -> Tensor:
-        index = order.reshape(batch, count, *([1] * (values.dim() - 2))).expand(batch, count, *values.shape[2:])
-        return torch.gather(values, 1, index)
+        return torch.gather(values, 1, per_ray(values, order))
 
     rendered = render_rays(query, gathered(origins), gathered(directions), gathered(depths),
                            backdrop=gathered(backdrop), anchors=None if anchors is None else gathered(anchors),
@@ -175,9 +178,7 @@ def render_rays_that_hit(query: Query, hit: Tensor, origins: Tensor, directions:
     def scattered(part: Tensor | None, nothing: Tensor) -> Tensor | None:
         if part is None:
             return None
-        keep = kept.reshape(batch, count, *([1] * (part.dim() - 2)))
-        index = order.reshape(batch, count, *([1] * (part.dim() - 2))).expand_as(part)
-        return nothing.scatter(1, index, torch.where(keep, part, gathered(nothing)))
+        return nothing.scatter(1, per_ray(part, order), torch.where(per_ray(part, kept), part, gathered(nothing)))
 
     surface = origins + backdrop[..., None] * directions
     n = rendered.jacobian.shape[-1]
