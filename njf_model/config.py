@@ -20,6 +20,7 @@ from njf_data.errors import NjfError
 class ModelConfig:
     feature_dim: int = 64
     encoder_widths: tuple[int, ...] = (32, 64, 128)  # channels of each stride-2 stage
+    encoder_refine_blocks: int = 0  # residual 3x3 blocks on the mixed half-resolution features (encoder.py)
     width: int = 96
     layers: int = 4
     frequencies: int = 6

@@ -37,22 +37,56 @@ def checked_widths(widths) -> tuple[int, ...]:
     return widths
 
 
+def checked_refine_blocks(blocks, feature_dim: int) -> int:
+    """The number of refine blocks, or a clear error: a whole number, on features GroupNorm can split."""
+    if not isinstance(blocks, int) or blocks < 0:
+        raise NjfError(f"model.encoder_refine_blocks={blocks!r}: give a whole number, 0 or more")
+    if blocks and feature_dim % 8:
+        raise NjfError(f"model.encoder_refine_blocks={blocks} needs model.feature_dim a multiple of 8 "
+                       f"(it is {feature_dim})")
+    return blocks
+
+
+class _Refine(nn.Module):
+    """A residual pair of 3x3 convolutions on the mixed half-resolution features.
+
+    The 1x1 mix only adds the levels pixel by pixel: a fine feature on a thin link cannot be
+    read in the light of the coarse context around it. These layers can. The second
+    convolution starts at zero, so an encoder with them starts as the one without.
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.GroupNorm(8, channels), nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1, bias=False),
+            nn.GroupNorm(8, channels), nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1),
+        )
+        nn.init.zeros_(self.layers[-1].weight)
+        nn.init.zeros_(self.layers[-1].bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.layers(x)
+
+
 class ImageEncoder(nn.Module):
     """(B, H, W, 3) uint8 images -> (B, F, H/2, W/2) features.
 
     One stride-2 stage per entry of ``widths`` (its channels). Each stage widens what a feature
     sees: three stages see about 43 pixels of the input, four about 91. A link's depth depends
-    on the pose of the links before it, which a small window does not show.
+    on the pose of the links before it, which a small window does not show. ``refine_blocks``
+    residual 3x3 blocks then work on the mixed features at half resolution (:class:`_Refine`).
     """
 
     downsampling = 2
 
-    def __init__(self, feature_dim: int = 64, widths: tuple[int, ...] = (32, 64, 128)):
+    def __init__(self, feature_dim: int = 64, widths: tuple[int, ...] = (32, 64, 128), refine_blocks: int = 0):
         super().__init__()
         widths = checked_widths(widths)
+        checked_refine_blocks(refine_blocks, feature_dim)
         inputs = (3,) + widths[:-1]
         self.stages = nn.ModuleList([_block(c_in, c_out, 2) for c_in, c_out in zip(inputs, widths)])
         self.mix = nn.Conv2d(sum(widths), feature_dim, 1)
+        self.refine = nn.Sequential(*[_Refine(feature_dim) for _ in range(refine_blocks)])
         self.feature_dim = feature_dim
 
     @shaped
@@ -65,4 +99,4 @@ class ImageEncoder(nn.Module):
         size = levels[0].shape[-2:]
         upsampled = [levels[0]] + [F.interpolate(level, size=size, mode="bilinear", align_corners=False)
                                    for level in levels[1:]]
-        return self.mix(torch.cat(upsampled, dim=1))
+        return self.refine(self.mix(torch.cat(upsampled, dim=1)))

@@ -48,6 +48,7 @@ class FieldConfig:
     n_commands: int
     feature_dim: int = _ARCHITECTURE.feature_dim
     encoder_widths: tuple[int, ...] = _ARCHITECTURE.encoder_widths
+    encoder_refine_blocks: int = _ARCHITECTURE.encoder_refine_blocks
     width: int = _ARCHITECTURE.width
     layers: int = _ARCHITECTURE.layers
     frequencies: int = _ARCHITECTURE.frequencies
@@ -110,7 +111,7 @@ class NeuralJacobianField(nn.Module):
     def __init__(self, config: FieldConfig):
         super().__init__()
         self.config = config
-        self.encoder = ImageEncoder(config.feature_dim, tuple(config.encoder_widths))
+        self.encoder = ImageEncoder(config.feature_dim, tuple(config.encoder_widths), config.encoder_refine_blocks)
         encoded = 3 + 6 * config.frequencies
         # The first layer acts on [encoding(x), features(x)]; its feature half (and the skip that
         # feeds features in again halfway, as pixelNeRF does) is linear, and so is bilinear

@@ -280,6 +280,39 @@ def test_each_encoder_stage_widens_what_a_feature_sees() -> None:
         assert bool((before[0, :, 32, 32] != after[0, :, 32, 32]).any()) == reaches, widths
 
 
+def test_refine_blocks_start_as_the_plain_encoder_and_then_read_each_feature_with_its_neighbours() -> None:
+    """With the stages' weights shared, an encoder with refine blocks gives exactly the plain encoder's
+    features at initialisation; once its last convolutions have weights, a feature changes with a pixel
+    12 px away, beyond what the plain encoder's two stages reach (about 8 px either side)."""
+    torch.manual_seed(0)
+    plain, refined = ImageEncoder(8, (8, 8)).eval(), ImageEncoder(8, (8, 8), refine_blocks=2).eval()
+    refined.load_state_dict(plain.state_dict(), strict=False)
+    image = torch.randint(0, 256, (1, 64, 64, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(plain(image), refined(image))
+        for block in refined.refine:
+            torch.nn.init.normal_(block.layers[-1].weight, std=0.1)
+        assert not torch.allclose(plain(image), refined(image))
+    for encoder in (plain, refined):  # GroupNorm's statistics span the image: taken out to see the reach alone
+        for module in list(encoder.stages) + [block.layers for block in getattr(encoder, "refine", [])]:
+            for i, layer in enumerate(module):
+                if isinstance(layer, torch.nn.GroupNorm):
+                    module[i] = torch.nn.Identity()
+    moved = image.clone()
+    moved[0, 32, 32 + 12] = 255 - moved[0, 32, 32 + 12]
+    for encoder, reaches in ((plain, False), (refined, True)):
+        with torch.no_grad():
+            before, after = encoder(image), encoder(moved)
+        assert bool((before[0, :, 16, 16] != after[0, :, 16, 16]).any()) == reaches
+
+
+def test_refine_blocks_must_be_a_whole_number(shards: Path, tmp_path: Path, capsys) -> None:
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set",
+               "model.encoder_refine_blocks=-1", "--quiet") == 1
+    assert "model.encoder_refine_blocks=-1: give a whole number, 0 or more" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_an_unknown_depth_loss_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
     assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "depth_loss=huber",
                "--quiet") == 1
