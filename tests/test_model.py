@@ -260,6 +260,17 @@ def test_encoder_widths_must_be_multiples_of_eight(shards: Path, tmp_path: Path,
     assert not (tmp_path / "bad").exists()
 
 
+def _without_group_norm(encoder: ImageEncoder) -> ImageEncoder:
+    """The encoder with its GroupNorms replaced by identities: their statistics span the whole image,
+    so a changed pixel would reach every feature through them, hiding the convolutions' own reach."""
+    for module in list(encoder.modules()):
+        if isinstance(module, torch.nn.Sequential):
+            for i, layer in enumerate(module):
+                if isinstance(layer, torch.nn.GroupNorm):
+                    module[i] = torch.nn.Identity()
+    return encoder
+
+
 def test_each_encoder_stage_widens_what_a_feature_sees() -> None:
     """A fourth stage keeps the half-resolution volume and lets a feature see twice as far: a pixel changed
     36 px away reaches the centre's feature through four stages and not through three. (GroupNorm's
@@ -269,11 +280,7 @@ def test_each_encoder_stage_widens_what_a_feature_sees() -> None:
     moved = image.clone()
     moved[0, 64, 64 + 36] = 255 - moved[0, 64, 64 + 36]
     for widths, reaches in (((8, 8, 8), False), ((8, 8, 8, 8), True)):
-        encoder = ImageEncoder(8, widths).eval()
-        for stage in encoder.stages:
-            for i, layer in enumerate(stage):
-                if isinstance(layer, torch.nn.GroupNorm):
-                    stage[i] = torch.nn.Identity()
+        encoder = _without_group_norm(ImageEncoder(8, widths).eval())
         with torch.no_grad():
             before, after = encoder(image), encoder(moved)
         assert before.shape == (1, 8, 64, 64)
@@ -293,14 +300,9 @@ def test_refine_blocks_start_as_the_plain_encoder_and_then_read_each_feature_wit
         for block in refined.refine:
             torch.nn.init.normal_(block.layers[-1].weight, std=0.1)
         assert not torch.allclose(plain(image), refined(image))
-    for encoder in (plain, refined):  # GroupNorm's statistics span the image: taken out to see the reach alone
-        for module in list(encoder.stages) + [block.layers for block in getattr(encoder, "refine", [])]:
-            for i, layer in enumerate(module):
-                if isinstance(layer, torch.nn.GroupNorm):
-                    module[i] = torch.nn.Identity()
     moved = image.clone()
     moved[0, 32, 32 + 12] = 255 - moved[0, 32, 32 + 12]
-    for encoder, reaches in ((plain, False), (refined, True)):
+    for encoder, reaches in ((_without_group_norm(plain), False), (_without_group_norm(refined), True)):
         with torch.no_grad():
             before, after = encoder(image), encoder(moved)
         assert bool((before[0, :, 16, 16] != after[0, :, 16, 16]).any()) == reaches
