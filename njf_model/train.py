@@ -15,6 +15,7 @@ the gradients; rank 0 writes the run folder.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -319,7 +320,12 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         checksums = [None] * world
         torch.distributed.all_gather_object(checksums, float(sum(p.double().sum() for p in field.parameters())))
         summary["ranks_in_sync"] = len(set(checksums)) == 1
-        # Leave together: a rank that exits while its peer still holds the connection can abort.
+        # The DDP wrapper holds the process group and sits in reference cycles (the last losses' graph may
+        # reach it too), so left alone it outlives destroy_process_group and gloo is torn down at
+        # interpreter exit, when the peer may have gone, which can abort the process. Release it here,
+        # while both ranks are still connected, then leave together.
+        del model, losses
+        gc.collect()
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return summary

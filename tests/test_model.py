@@ -435,7 +435,9 @@ def test_two_process_ddp_run_keeps_ranks_equal(shards: Path, tmp_path: Path) -> 
                              "-m", "njf_cli.main", "train", str(shards), "--out",
                              str(tmp_path / "ddp"), "--steps", "6", *TINY, "--set", "threads=1", "--quiet", "--json"],
                             capture_output=True, text=True, env=env, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
+    # What the ranks printed comes before the launcher's own report, whose traceback says only who died.
+    ranks_said = result.stderr.split("torch/distributed/elastic")[0]
+    assert result.returncode == 0, ranks_said[-3000:] or result.stderr[-2000:]
     summaries = [json.loads(part) for part in _json_objects(result.stdout)]
     assert summaries and all(s["world_size"] == 2 and s["ranks_in_sync"] for s in summaries)
     assert json.loads((tmp_path / "ddp/checkpoints/latest.json").read_text())["step"] == 6
