@@ -380,21 +380,40 @@ class LoopResult:
 TRACKERS = ("lk", "oracle")
 
 
+@dataclass(frozen=True)
+class OracleError:
+    """Errors of a made-up tracker, put on the oracle's true positions to measure what the loop
+    tolerates (benchmarks/bench_tracker_tolerance.py): each point is reported at
+    ``target + shrink * (true - target) + N(0, noise_px²)`` (model px). ``shrink`` < 1 is the bias
+    Lucas-Kanade shows on a thin link over a textured table: it reports part of the way still to go."""
+
+    shrink: float = 1.0
+    noise_px: float = 0.0
+    seed: int = 0
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
 def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, controller: str, *, model=None,
              K=None, world_from_camera=None, params: ControlParams = ControlParams(),
              broyden: BroydenParams = BroydenParams(), seed: int = 0, snapshots: int = 8,
-             tracking: str = "lk") -> LoopResult:
+             tracking: str = "lk", oracle_error: OracleError | None = None) -> LoopResult:
     """Run one controller ("njf" or "broyden") on the task; the robot starts at rest (u = 0).
 
     ``tracking``: "lk" finds the points in each frame (:func:`locate`); "oracle" takes their true
     positions from the sim (a reference from :func:`oracle_reference`), which measures the
     controller apart from the tracker. With the truth recorded (``make_reference(truth=True)``)
     each step also logs how far the tracker is from it (``tracking_error_px``: median over the
-    points it sees that lie on the robot) and the true RMS distance still to go (``true_rms_px``)."""
+    points it sees that lie on the robot) and the true RMS distance still to go (``true_rms_px``).
+    ``oracle_error`` (with the oracle only) corrupts its positions as :class:`OracleError` says."""
     if tracking not in TRACKERS:
         raise NjfError(f"unknown tracking {tracking!r}; choose one of {', '.join(TRACKERS)}")
     if tracking == "oracle" and reference.truth is None:
         raise NjfError("the oracle tracker needs the reference's truth: make_reference(..., truth=True)")
+    if oracle_error is not None and tracking != "oracle":
+        raise NjfError("oracle_error corrupts the oracle's positions: use it with tracking='oracle'")
+    corruption = np.random.default_rng(oracle_error.seed) if oracle_error is not None else None
     world.robot = SimRobot(world.scene, seed=seed)
     world.robot.settle(max_time=3.0)
     u = np.zeros(len(world.low))
@@ -412,6 +431,9 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views)
         t_track = time.perf_counter() - start
         targets = reference.tracks[:, k]
+        if corruption is not None:
+            points = (targets + oracle_error.shrink * (points - targets)
+                      + corruption.normal(0.0, oracle_error.noise_px, points.shape))
         rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
         markers = world.markers.positions(world.robot)
         result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),

@@ -22,8 +22,8 @@ import torch
 
 from njf_data.dataset import Dataset
 from njf_data.jsonio import validate
-from njf_model.closed_loop import (SimWorld, Views, lift_reference, load_task, make_reference, model_camera,
-                                   oracle_reference, run_loop)
+from njf_model.closed_loop import (OracleError, SimWorld, Views, lift_reference, load_task, make_reference,
+                                   model_camera, oracle_reference, run_loop)
 from njf_model.control import ControlParams
 from njf_model.inference import TrainedModel
 
@@ -66,10 +66,11 @@ def _tracking_summary(trace: list) -> dict:
 def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean",), controllers=("njf", "broyden"),
             params: ControlParams = ControlParams(), max_steps: int | None = None, targets: str | None = None,
             track_scale: float = 2.5, seed: int = 0, threads: int = 1, progress=None,
-            tracking: str = "lk") -> tuple[dict, dict]:
+            tracking: str = "lk", oracle_error: OracleError | None = None) -> tuple[dict, dict]:
     """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
     ``tracking="oracle"`` gives both controllers the sim's true point positions instead of the
-    tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker."""
+    tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
+    ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates."""
     torch.set_num_threads(threads)  # one: on a busy 2-core machine two threads are 3-6x slower (docs/control.md)
     model = TrainedModel.load(run)
     dataset_root = Path(dataset or model.meta["dataset"])
@@ -84,6 +85,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
                 "track_resolution": list(views.track_size), "tracking": tracking, "params": params.to_json(),
+                **({"oracle_error": oracle_error.to_json()} if oracle_error is not None else {}),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
@@ -108,7 +110,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
             for name in controllers:
                 started = time.perf_counter()
                 results[name] = run_loop(world, reference, task, views, name, model=model, K=K,
-                                         world_from_camera=pose, params=params, seed=seed, tracking=tracking)
+                                         world_from_camera=pose, params=params, seed=seed, tracking=tracking,
+                                         oracle_error=oracle_error)
                 runs[name] = _summary(results[name], reference, world) | {"points": len(reference.tracks),
                                                                           "wall_s": time.perf_counter() - started}
                 if progress:

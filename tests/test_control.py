@@ -283,6 +283,23 @@ def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path)
     assert goal[-1] < goal[0]  # Broyden on exact positions moves the finger towards the goal
 
 
+def test_a_made_up_tracker_error_shrinks_what_the_oracle_reports(finger_run, tmp_path: Path) -> None:
+    from njf_data.errors import NjfError
+    from njf_model.closed_loop import OracleError
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    task = str(write_task(tmp_path, max_steps=2))
+    document, _ = control(run, task, dataset=dataset, tracking="oracle", controllers=("njf",),
+                          oracle_error=OracleError(shrink=0.5))
+    assert document["oracle_error"] == {"shrink": 0.5, "noise_px": 0.0, "seed": 0}
+    for step in document["scenarios"]["clean"]["distance_to_goal"]:
+        # reported = target + 0.5 (true - target): half the true distance still to go
+        assert step["rms_px"] == pytest.approx(0.5 * step["true_rms_px"], rel=1e-6, abs=1e-9)
+    with pytest.raises(NjfError, match="tracking='oracle'"):
+        control(run, task, dataset=dataset, tracking="lk", controllers=("njf",), oracle_error=OracleError(0.5))
+
+
 def test_the_truth_is_read_at_a_resolution_the_sim_can_render() -> None:
     from njf_model.closed_loop import truth_camera
     from njf_data.sim.scene import MAX_RENDER_SIZE

@@ -1,0 +1,85 @@
+"""What tracker the closed loop needs: the loop with the sim's true point positions, corrupted
+the way a tracker errs, against the final marker error it reaches.
+
+    python benchmarks/bench_tracker_tolerance.py RUN --task square [--seeds 0,1,2]
+        [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16]
+
+Each error ``SHRINK:NOISE`` reports every point at ``target + SHRINK (true - target)`` plus Gaussian
+noise of NOISE model px per axis and step (njf_model.closed_loop.OracleError): SHRINK < 1 is the
+bias Lucas-Kanade has on a thin link over a textured table (benchmarks/bench_tracking.py measures
+how much of the motion it recovers), NOISE its jitter. ``1:0`` is the exact oracle. The NJF
+controller runs with the defaults (``--set NAME=VALUE`` changes a ControlParams field), in the clean
+scene, one loop per seed. Prints one JSON object naming the machine; evaluation only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import fields, replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+from machine import machine  # noqa: E402
+from njf_model.closed_loop import OracleError  # noqa: E402
+from njf_model.control import ControlParams  # noqa: E402
+from njf_model.control_eval import control  # noqa: E402
+
+
+def parse_errors(text: str) -> list[tuple[float, float]]:
+    try:
+        return [(float(shrink), float(noise)) for shrink, noise in (item.split(":") for item in text.split(","))]
+    except ValueError:
+        raise SystemExit(f"--errors {text!r}: give SHRINK:NOISE pairs separated by commas, e.g. 1:0,0.7:0")
+
+
+def parse_params(items: list[str]) -> ControlParams:
+    types = {f.name: f.type for f in fields(ControlParams)}
+    changes = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in types:
+            raise SystemExit(f"--set {item!r}: no control parameter {name!r}; known: {', '.join(types)}")
+        default = getattr(ControlParams(), name)
+        changes[name] = (value.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(value)
+    return replace(ControlParams(), **changes)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--task", default="square")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--errors", default="1:0,1:0.1,1:0.3,0.7:0,0.5:0")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    args = parser.parse_args()
+    params = parse_params(args.set)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    rows, started = [], time.perf_counter()
+    for shrink, noise in parse_errors(args.errors):
+        loops = []
+        for seed in seeds:
+            document, _ = control(args.run, args.task, seed=seed, controllers=("njf",), tracking="oracle",
+                                  params=params, oracle_error=OracleError(shrink, noise, seed))
+            clean = document["scenarios"]["clean"]
+            loops.append({"seed": seed, "final_marker_error_mm": clean["final_marker_error_mm"],
+                          "steps": clean["steps"], "reference_steps_done": clean["reference_steps_done"],
+                          "reference_steps": clean["reference_steps"], "stop_reason": clean["stop_reason"]})
+            print(json.dumps({"shrink": shrink, "noise_px": noise} | loops[-1]), file=sys.stderr, flush=True)
+        errors = [loop["final_marker_error_mm"] for loop in loops]
+        rows.append({"shrink": shrink, "noise_px": noise, "mean_final_marker_error_mm": float(np.mean(errors)),
+                     "reached": sum(loop["stop_reason"] == "reached" for loop in loops), "loops": loops})
+    print(json.dumps({"benchmark": "tracker_tolerance", "machine": machine(), "run": str(args.run),
+                      "checkpoint_step": document["checkpoint_step"], "task": args.task, "seeds": seeds,
+                      "params": params.to_json(), "wall_s": time.perf_counter() - started, "errors": rows,
+                      "command": "python benchmarks/bench_tracker_tolerance.py " + " ".join(sys.argv[1:])},
+                     indent=2))
+
+
+if __name__ == "__main__":
+    main()
