@@ -28,6 +28,9 @@ def control_options(func):
         click.option("--fixed-damping", is_flag=True,
                      help="Keep the damping fixed instead of growing it after steps that fall short of the "
                           "error reduction they predicted (the NJF controller's trust region)."),
+        click.option("--damping-patience", type=click.IntRange(min=0), default=0,
+                     help="Start the grown damping again after this many steps in a row at its cap (0: never); "
+                          "keeps a noisy tracker's loop learning (benchmarks/bench_tracker_tolerance.py)."),
         click.option("--min-points", type=click.IntRange(min=0), default=0,
                      help="Hold still while fewer points than this take part in the solve (0: never). Stops a "
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
@@ -53,8 +56,8 @@ def control_options(func):
     return func
 
 
-def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, min_points, max_step,
-         correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
+def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, min_points,
+         max_step, correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -64,7 +67,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
-                           min_points=min_points, correction=correction, gate_correction=not always_correct)
+                           damping_patience=damping_patience, min_points=min_points, correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking)

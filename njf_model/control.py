@@ -73,6 +73,9 @@ class ControlParams:
     recheck_every: int = 4  # a ray that rendered nothing is rendered again only every this many steps (1: always)
     adaptive_damping: bool = True  # grow λ after steps that fell short of their predicted error reduction
     max_damping_scale: float = 64.0  # ... up to this times ``damping``
+    # After this many steps in a row at that cap, λ starts again from ``damping`` (0: never). Held at the
+    # cap the steps become too short for the online correction to learn from through the tracker's noise.
+    damping_patience: int = 0
     # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller),
     # and its gate: the corrected Jacobians are used only while they have predicted the tracked motion
     # better than the model's alone. Always on, 0.2 helped poppy, whose distal Jacobians are poor, and
@@ -262,6 +265,7 @@ class JacobianController:
         self.empty: np.ndarray | None = None  # per point: its ray's last full render showed nothing
         self._steps = 0
         self.damping_scale = 1.0  # λ = damping_scale x params.damping (adaptive_damping)
+        self.steps_at_cap = 0  # consecutive judged steps with damping_scale at max_damping_scale
         self._last_step: tuple | None = None  # (targets, used, error, predicted error after the step)
         self.residual: np.ndarray | None = None  # (N, 2, n) online correction of the 2D Jacobians
         self._last_motion: tuple | None = None  # (points, used, model's J, du) of the last step
@@ -272,7 +276,7 @@ class JacobianController:
 
     def reset(self) -> None:
         self.depth_guess, self.confirmed, self.empty, self._steps = None, None, None, 0
-        self.damping_scale, self._last_step = 1.0, None
+        self.damping_scale, self._last_step, self.steps_at_cap = 1.0, None, 0
         self.residual, self._last_motion = None, None
         self.miss_model, self.miss_corrected = None, None
 
@@ -311,7 +315,7 @@ class JacobianController:
             return
         last_targets, last_used, last_error, predicted = last
         if last_targets.shape != targets.shape or not np.array_equal(last_targets, targets):
-            self.damping_scale = 1.0  # a new reference step: a new local problem, errors not comparable
+            self.damping_scale, self.steps_at_cap = 1.0, 0  # a new reference step: a new local problem
             return
         both = last_used & used
         if not both.any():
@@ -326,6 +330,10 @@ class JacobianController:
             self.damping_scale = min(self.damping_scale * 4.0, self.params.max_damping_scale)
         elif ratio > 0.75:
             self.damping_scale = max(self.damping_scale / 2.0, 1.0)
+        capped = self.damping_scale >= self.params.max_damping_scale
+        self.steps_at_cap = self.steps_at_cap + 1 if capped else 0
+        if self.params.damping_patience and self.steps_at_cap >= self.params.damping_patience:
+            self.damping_scale, self.steps_at_cap = 1.0, 0
 
     def step(self, image: np.ndarray, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
              u: np.ndarray) -> StepResult:

@@ -219,6 +219,22 @@ def test_the_damping_grows_after_steps_that_fall_short_of_their_prediction_and_s
     assert fixed.damping_scale == 1.0
 
 
+def test_with_patience_the_damping_starts_again_after_that_many_steps_at_its_cap() -> None:
+    targets, used, error = np.zeros((4, 2)), np.ones(4, bool), np.full((4, 2), 2.0)
+
+    def scales(params: ControlParams, steps: int) -> list[float]:
+        controller, seen = JacobianController(None, K.numpy(), POSE.numpy(), params), []
+        for _ in range(steps):  # every step predicted to reach the target and achieved nothing
+            controller._last_step = (targets.copy(), used, error.copy(), np.zeros((4, 2)))
+            controller._judge_last_step(targets, used, error)
+            seen.append(controller.damping_scale)
+        return seen
+
+    assert scales(ControlParams(max_damping_scale=16.0), 6) == [4.0, 16.0, 16.0, 16.0, 16.0, 16.0]
+    # at the cap on steps 2 and 3: started again on the third, and grows from there
+    assert scales(ControlParams(max_damping_scale=16.0, damping_patience=2), 6) == [4.0, 16.0, 1.0, 4.0, 16.0, 1.0]
+
+
 def test_broyden_learns_a_linear_plant() -> None:
     rng = np.random.default_rng(1)
     plant = rng.normal(size=(6, 2, 2)) * 20  # px per unit
