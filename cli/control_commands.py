@@ -29,8 +29,9 @@ def control_options(func):
                      help="Keep the damping fixed instead of growing it after steps that fall short of the "
                           "error reduction they predicted (the NJF controller's trust region)."),
         click.option("--damping-patience", type=click.IntRange(min=0), default=0,
-                     help="Start the grown damping again after this many steps in a row at its cap (0: never); "
-                          "keeps a noisy tracker's loop learning (benchmarks/bench_tracker_tolerance.py)."),
+                     help="Start the grown damping again after this many steps in a row at its cap (0: never). "
+                          "An experiment for noisy trackers: it helped poppy's square at 0.1 px of noise, not MIT "
+                          "(docs/control.md)."),
         click.option("--min-points", type=click.IntRange(min=0), default=0,
                      help="Hold still while fewer points than this take part in the solve (0: never). Stops a "
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
