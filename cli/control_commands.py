@@ -68,7 +68,8 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
-                           damping_patience=damping_patience, min_points=min_points, correction=correction, gate_correction=not always_correct)
+                           damping_patience=damping_patience, min_points=min_points, correction=correction,
+                           gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking)
