@@ -2,14 +2,15 @@
 the way a tracker errs, against the final marker error it reaches.
 
     python benchmarks/bench_tracker_tolerance.py RUN --task square [--seeds 0,1,2]
-        [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16]
+        [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16] [--baseline]
 
 Each error ``SHRINK:NOISE`` reports every point at ``target + SHRINK (true - target)`` plus Gaussian
 noise of NOISE model px per axis and step (njf_model.closed_loop.OracleError): SHRINK < 1 is the
 bias Lucas-Kanade has on a thin link over a textured table (benchmarks/bench_tracking.py measures
 how much of the motion it recovers), NOISE its jitter. ``1:0`` is the exact oracle. The NJF
 controller runs with the defaults (``--set NAME=VALUE`` changes a ControlParams field), in the clean
-scene, one loop per seed. Prints one JSON object naming the machine; evaluation only.
+scene, one loop per seed; with ``--baseline`` the Broyden baseline runs on the same corrupted points.
+Prints one JSON object naming the machine; evaluation only.
 """
 
 from __future__ import annotations
@@ -50,6 +51,17 @@ def parse_params(items: list[str]) -> ControlParams:
     return replace(ControlParams(), **changes)
 
 
+def summary(seed: int, result: dict) -> dict:
+    return {"seed": seed, "final_marker_error_mm": result["final_marker_error_mm"], "steps": result["steps"],
+            "reference_steps_done": result["reference_steps_done"], "reference_steps": result["reference_steps"],
+            "stop_reason": result["stop_reason"]}
+
+
+def aggregate(loops: list[dict]) -> dict:
+    return {"mean_final_marker_error_mm": float(np.mean([loop["final_marker_error_mm"] for loop in loops])),
+            "reached": sum(loop["stop_reason"] == "reached" for loop in loops), "loops": loops}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -57,23 +69,27 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--errors", default="1:0,1:0.1,1:0.3,0.7:0,0.5:0")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--baseline", action="store_true", help="also run the Broyden baseline")
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
+    controllers = ("njf", "broyden") if args.baseline else ("njf",)
     rows, started = [], time.perf_counter()
     for shrink, noise in parse_errors(args.errors):
-        loops = []
+        loops = {name: [] for name in controllers}
         for seed in seeds:
-            document, _ = control(args.run, args.task, seed=seed, controllers=("njf",), tracking="oracle",
+            document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="oracle",
                                   params=params, oracle_error=OracleError(shrink, noise, seed))
             clean = document["scenarios"]["clean"]
-            loops.append({"seed": seed, "final_marker_error_mm": clean["final_marker_error_mm"],
-                          "steps": clean["steps"], "reference_steps_done": clean["reference_steps_done"],
-                          "reference_steps": clean["reference_steps"], "stop_reason": clean["stop_reason"]})
-            print(json.dumps({"shrink": shrink, "noise_px": noise} | loops[-1]), file=sys.stderr, flush=True)
-        errors = [loop["final_marker_error_mm"] for loop in loops]
-        rows.append({"shrink": shrink, "noise_px": noise, "mean_final_marker_error_mm": float(np.mean(errors)),
-                     "reached": sum(loop["stop_reason"] == "reached" for loop in loops), "loops": loops})
+            for name, result in (("njf", clean), ("broyden", clean.get("baseline"))):
+                if name in controllers:
+                    loops[name].append(summary(seed, result))
+                    print(json.dumps({"controller": name, "shrink": shrink, "noise_px": noise} | loops[name][-1]),
+                          file=sys.stderr, flush=True)
+        row = {"shrink": shrink, "noise_px": noise} | aggregate(loops["njf"])
+        if args.baseline:
+            row["baseline"] = aggregate(loops["broyden"])
+        rows.append(row)
     print(json.dumps({"benchmark": "tracker_tolerance", "machine": machine(), "run": str(args.run),
                       "checkpoint_step": document["checkpoint_step"], "task": args.task, "seeds": seeds,
                       "params": params.to_json(), "wall_s": time.perf_counter() - started, "errors": rows,
