@@ -27,7 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from machine import machine  # noqa: E402
+from njf_data.errors import NjfError  # noqa: E402
 from njf_model.closed_loop import OracleError  # noqa: E402
+from njf_model.config import convert_setting  # noqa: E402
 from njf_model.control import ControlParams  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
 
@@ -40,14 +42,17 @@ def parse_errors(text: str) -> list[tuple[float, float]]:
 
 
 def parse_params(items: list[str]) -> ControlParams:
-    types = {f.name: f.type for f in fields(ControlParams)}
+    """ControlParams with ``NAME=VALUE`` changes, each converted as `njf train --set` converts its settings."""
+    types = {f.name: str(f.type) for f in fields(ControlParams)}
     changes = {}
     for item in items:
         name, _, value = item.partition("=")
         if name not in types:
             raise SystemExit(f"--set {item!r}: no control parameter {name!r}; known: {', '.join(types)}")
-        default = getattr(ControlParams(), name)
-        changes[name] = (value.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(value)
+        try:
+            changes[name] = convert_setting(value, types[name], name)
+        except NjfError as e:
+            raise SystemExit(f"--set {item!r}: {e}") from None
     return replace(ControlParams(), **changes)
 
 

@@ -78,7 +78,7 @@ class TrainConfig:
 TRAINING_BEFORE_SETTINGS_EXISTED = {"depth_loss": "squared"}
 
 
-def _convert(raw: Any, type_name: str, dotted: str) -> Any:
+def convert_setting(raw: Any, type_name: str, dotted: str) -> Any:
     """A value from a file (already typed) or the command line (a string) as the field's type."""
     if raw is None or (isinstance(raw, str) and raw.lower() in ("none", "null")):
         if "None" not in type_name:
@@ -113,7 +113,7 @@ def _set(config: Any, dotted: str, raw: Any) -> None:
     fields = {f.name: f for f in dataclasses.fields(target)}
     if name not in fields:
         raise NjfError(f"unknown setting {dotted!r}; known here: {', '.join(sorted(fields))}")
-    setattr(target, name, _convert(raw, str(fields[name].type), dotted))
+    setattr(target, name, convert_setting(raw, str(fields[name].type), dotted))
 
 
 def _flatten(values: dict, prefix: str = "") -> dict[str, Any]:
