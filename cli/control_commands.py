@@ -32,6 +32,10 @@ def control_options(func):
                      help="Start the grown damping again after this many steps in a row at its cap (0: never). "
                           "An experiment for noisy trackers: it helped poppy's square at 0.1 px of noise, not MIT "
                           "(docs/control.md)."),
+        click.option("--judge-sigmas", type=click.FloatRange(min=0), default=2.0,
+                     help="The trust region grows the damping after a step only if it fell short of its predicted "
+                          "error reduction by more than this many standard errors of the measured reduction (0: "
+                          "on the ratio alone, as before). Keeps a noisy tracker's jitter from stalling the loop."),
         click.option("--min-points", type=click.IntRange(min=0), default=0,
                      help="Hold still while fewer points than this take part in the solve (0: never). Stops a "
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
@@ -57,8 +61,8 @@ def control_options(func):
     return func
 
 
-def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, min_points,
-         max_step, correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
+def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
+         min_points, max_step, correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -68,8 +72,8 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                        f"{summary['final_marker_error_mm']:.2f} mm ({summary['stop_reason']})", err=True)
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
-                           damping_patience=damping_patience, min_points=min_points, correction=correction,
-                           gate_correction=not always_correct)
+                           damping_patience=damping_patience, judge_sigmas=judge_sigmas, min_points=min_points,
+                           correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking)

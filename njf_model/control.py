@@ -18,6 +18,9 @@ trust region does (Levenberg-Marquardt): while the targets stay the same, the er
 step achieved is compared with the reduction its Jacobians predicted, and λ grows (x4) after a
 step that achieved less than a quarter of it, shrinks (/2, down to ``damping``) after one that
 achieved more than three quarters, and starts again from ``damping`` at each new reference step.
+A shortfall counts only if it exceeds ``judge_sigmas`` standard errors of the measured reduction
+(estimated from how the points' own achieved-minus-predicted reductions scatter): near a target the
+measurement is mostly the tracker's noise, and judged on the ratio alone that noise ratchets λ up.
 Where the learnt Jacobian is wrong (a joint the camera barely sees), steps along it stop paying
 off and get damped, instead of walking that joint away while the loop waits at a step.
 
@@ -76,6 +79,12 @@ class ControlParams:
     # After this many steps in a row at that cap, λ starts again from ``damping`` (0: never). Held at the
     # cap the steps become too short for the online correction to learn from through the tracker's noise.
     damping_patience: int = 0
+    # A step is judged short (λ grows) only if its achieved reduction fell below a quarter of the predicted one
+    # by more than this many standard errors of the measured reduction (the spread over the points of their
+    # achieved-minus-predicted reductions, / √N);
+    # 0: on the ratio alone. Near a target the measured reduction is mostly the tracker's noise, and judged on
+    # the ratio alone that noise ratchets λ to its cap, where the steps are too short to learn from.
+    judge_sigmas: float = 2.0
     # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller),
     # and its gate: the corrected Jacobians are used only while they have predicted the tracked motion
     # better than the model's alone. Always on, 0.2 helped poppy, whose distal Jacobians are poor, and
@@ -320,13 +329,18 @@ class JacobianController:
         both = last_used & used
         if not both.any():
             return
-        before = float(np.mean(np.sum(last_error[both] ** 2, -1)))
-        expected = before - float(np.mean(np.sum(predicted[both] ** 2, -1)))
-        achieved = before - float(np.mean(np.sum(error[both] ** 2, -1)))
+        before_i = np.sum(last_error[both] ** 2, -1)
+        before = float(np.mean(before_i))
+        expected_i = before_i - np.sum(predicted[both] ** 2, -1)
+        expected = float(np.mean(expected_i))
+        achieved_i = before_i - np.sum(error[both] ** 2, -1)
+        achieved = float(np.mean(achieved_i))
         if expected <= 1e-12 * max(before, 1e-12):
             return
         ratio = achieved / expected
-        if ratio < 0.25:
+        # the measured reduction's standard error, from its spread over the points
+        uncertainty = self.params.judge_sigmas * float(np.std(achieved_i - expected_i)) / np.sqrt(len(achieved_i))
+        if achieved + uncertainty < 0.25 * expected:
             self.damping_scale = min(self.damping_scale * 4.0, self.params.max_damping_scale)
         elif ratio > 0.75:
             self.damping_scale = max(self.damping_scale / 2.0, 1.0)

@@ -235,6 +235,27 @@ def test_with_patience_the_damping_starts_again_after_that_many_steps_at_its_cap
     assert scales(ControlParams(max_damping_scale=16.0, damping_patience=2), 6) == [4.0, 16.0, 1.0, 4.0, 16.0, 1.0]
 
 
+def test_with_judge_sigmas_a_shortfall_within_the_measurement_noise_leaves_the_damping_alone() -> None:
+    rng = np.random.default_rng(0)
+    targets, used = np.zeros((100, 2)), np.ones(100, bool)
+    before = np.full((100, 2), 1.0)  # 2 px² per point; predicted to fall to 1.62 px² (expected 0.38)
+    predicted = np.full((100, 2), 0.9)
+
+    def judged(params: ControlParams, after: np.ndarray) -> float:
+        controller = JacobianController(None, K.numpy(), POSE.numpy(), params)
+        controller._last_step = (targets.copy(), used, before.copy(), predicted.copy())
+        controller._judge_last_step(targets, used, after)
+        return controller.damping_scale
+
+    # achieved 0.07 px² on average (under a quarter of 0.38), but the points scatter by ±0.6 px²: a
+    # standard error of 0.06, so the shortfall is within two of them
+    noisy = np.sqrt(np.clip(2.0 - 0.07 + rng.normal(scale=0.6, size=100), 0.0, None))[:, None] * np.sqrt(0.5) * np.ones(2)
+    assert judged(ControlParams(judge_sigmas=0.0), noisy) == 4.0  # on the ratio alone
+    assert judged(ControlParams(judge_sigmas=2.0), noisy) == 1.0
+    # a step that achieved nothing at every point is short however it is judged
+    assert judged(ControlParams(judge_sigmas=2.0), before.copy()) == 4.0
+
+
 def test_broyden_learns_a_linear_plant() -> None:
     rng = np.random.default_rng(1)
     plant = rng.normal(size=(6, 2, 2)) * 20  # px per unit
