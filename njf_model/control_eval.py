@@ -29,6 +29,7 @@ from njf_model.inference import TrainedModel
 
 SCHEMA = "control-metrics.schema.json"
 COLOURS = {"njf": (40, 110, 230), "broyden": (60, 160, 60)}  # BGR
+DEFAULT_TRACK_SCALE = 2.5  # tracking resolution / the run's, for tasks that do not set their own
 
 
 def _summary(result, reference, world) -> dict:
@@ -65,12 +66,13 @@ def _tracking_summary(trace: list) -> dict:
 
 def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean",), controllers=("njf", "broyden"),
             params: ControlParams = ControlParams(), max_steps: int | None = None, targets: str | None = None,
-            track_scale: float = 2.5, seed: int = 0, threads: int = 1, progress=None,
+            track_scale: float | None = None, seed: int = 0, threads: int = 1, progress=None,
             tracking: str = "lk", oracle_error: OracleError | None = None) -> tuple[dict, dict]:
     """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
     ``tracking="oracle"`` gives both controllers the sim's true point positions instead of the
     tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
-    ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates."""
+    ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates.
+    ``track_scale`` (tracking resolution / the run's) overrides the task's, whose default is 2.5."""
     torch.set_num_threads(threads)  # one: on a busy 2-core machine two threads are 3-6x slower (docs/control.md)
     model = TrainedModel.load(run)
     dataset_root = Path(dataset or model.meta["dataset"])
@@ -80,7 +82,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     capture = manifest.cameras[0]
     camera = camera or task.camera
     size = tuple(model.resolution)
-    track_scale = task.track_scale or track_scale
+    track_scale = track_scale or task.track_scale or DEFAULT_TRACK_SCALE
     views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))), model.input_resolution)
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),

@@ -337,6 +337,17 @@ def test_a_made_up_tracker_error_shrinks_what_the_oracle_reports(finger_run, tmp
         control(run, task, dataset=dataset, tracking="lk", controllers=("njf",), oracle_error=OracleError(0.5))
 
 
+def test_a_track_scale_given_by_the_caller_overrides_the_tasks(finger_run, tmp_path: Path) -> None:
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    task = str(write_task(tmp_path, max_steps=1))  # the task tracks at 4x
+    for given, expected in ((None, 4), (2.0, 2)):
+        document, _ = control(run, task, dataset=dataset, controllers=("njf",), track_scale=given)
+        width, height = document["resolution"]
+        assert document["track_resolution"] == [expected * width, expected * height]
+
+
 def test_the_truth_is_read_at_a_resolution_the_sim_can_render() -> None:
     from njf_model.closed_loop import truth_camera
     from njf_data.sim.scene import MAX_RENDER_SIZE
