@@ -1,0 +1,66 @@
+"""The deployed closed loop (the loop's own tracker) over several loop seeds, with the Broyden baseline
+on the same tracked points: final marker error per loop and the means.
+
+    python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
+        [--scenario clean] [--track-scale S] [--set NAME=VALUE] [--no-baseline]
+
+One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame, as
+`njf eval-control` runs it); ``--track-scale`` overrides the task's tracking resolution (its
+``track_scale``, else 2.5 times the run's), ``--set NAME=VALUE`` changes a ControlParams field as in
+benchmarks/bench_tracker_tolerance.py. The loops' spread is large (10-20 mm on poppy), so compare
+means over the same seeds. Prints one JSON object naming the machine; evaluation only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_tracker_tolerance import aggregate, parse_params, summary  # noqa: E402
+from machine import machine  # noqa: E402
+from njf_model.control_eval import control  # noqa: E402
+
+SCENARIOS = ("clean", "occluded", "background")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--task", default="square")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
+    parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
+    args = parser.parse_args()
+    params = parse_params(args.set)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    controllers = ("njf",) if args.no_baseline else ("njf", "broyden")
+    overrides = {} if args.track_scale is None else {"track_scale": args.track_scale}
+    loops, track_size, started = {name: [] for name in controllers}, None, time.perf_counter()
+    for seed in seeds:
+        document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="lk",
+                              scenarios=(args.scenario,), params=params, **overrides)
+        track_size = document.get("track_resolution", track_size)
+        entry = document["scenarios"][args.scenario]
+        for name, result in (("njf", entry), ("broyden", entry.get("baseline"))):
+            if name in controllers:
+                loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
+                print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
+    report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
+              "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
+              "seeds": seeds, "track_scale": args.track_scale, "track_resolution": track_size, "params": params.to_json(),
+              "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
+    if "broyden" in controllers:
+        report["baseline"] = aggregate(loops["broyden"])
+    report["command"] = "python benchmarks/bench_control_loops.py " + " ".join(sys.argv[1:])
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
