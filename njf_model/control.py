@@ -81,9 +81,9 @@ class ControlParams:
     damping_patience: int = 0
     # A step is judged short (λ grows) only if its achieved reduction fell below a quarter of the predicted one
     # by more than this many standard errors of the measured reduction (the spread over the points of their
-    # achieved-minus-predicted reductions, / √N);
-    # 0: on the ratio alone. Near a target the measured reduction is mostly the tracker's noise, and judged on
-    # the ratio alone that noise ratchets λ to its cap, where the steps are too short to learn from.
+    # achieved-minus-predicted reductions, / √N); 0: on the ratio alone. Near a target the measured reduction
+    # is mostly the tracker's noise, and judged on the ratio alone that noise ratchets λ to its cap, where the
+    # steps are too short to learn from.
     judge_sigmas: float = 2.0
     # Rate of the online Broyden correction of the model's 2D Jacobians (0: off, the paper's controller),
     # and its gate: the corrected Jacobians are used only while they have predicted the tracked motion
