@@ -2,7 +2,7 @@
 the way a tracker errs, against the final marker error it reaches.
 
     python benchmarks/bench_tracker_tolerance.py RUN --task square [--seeds 0,1,2]
-        [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16] [--baseline]
+        [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16] [--baseline] [--track-scale S]
 
 Each error ``SHRINK:NOISE`` reports every point at ``target + SHRINK (true - target)`` plus Gaussian
 noise of NOISE model px per axis and step (njf_model.closed_loop.OracleError): SHRINK < 1 is the
@@ -10,6 +10,8 @@ bias Lucas-Kanade has on a thin link over a textured table (benchmarks/bench_tra
 how much of the motion it recovers), NOISE its jitter. ``1:0`` is the exact oracle. The NJF
 controller runs with the defaults (``--set NAME=VALUE`` changes a ControlParams field), in the clean
 scene, one loop per seed; with ``--baseline`` the Broyden baseline runs on the same corrupted points.
+``--track-scale`` overrides the task's tracking resolution, which also places the reference points
+(a 3-px grid at that resolution), so the loops at two scales control different points.
 Prints one JSON object naming the machine; evaluation only.
 """
 
@@ -75,6 +77,7 @@ def main() -> None:
     parser.add_argument("--errors", default="1:0,1:0.1,1:0.3,0.7:0,0.5:0")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--baseline", action="store_true", help="also run the Broyden baseline")
+    parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -84,7 +87,8 @@ def main() -> None:
         loops = {name: [] for name in controllers}
         for seed in seeds:
             document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="oracle",
-                                  params=params, oracle_error=OracleError(shrink, noise, seed))
+                                  params=params, oracle_error=OracleError(shrink, noise, seed),
+                                  track_scale=args.track_scale)
             clean = document["scenarios"]["clean"]
             for name, result in (("njf", clean), ("broyden", clean.get("baseline"))):
                 if name in controllers:
@@ -97,6 +101,7 @@ def main() -> None:
         rows.append(row)
     print(json.dumps({"benchmark": "tracker_tolerance", "machine": machine(), "run": str(args.run),
                       "checkpoint_step": document["checkpoint_step"], "task": args.task, "seeds": seeds,
+                      "track_resolution": document["track_resolution"],
                       "params": params.to_json(), "wall_s": time.perf_counter() - started, "errors": rows,
                       "command": "python benchmarks/bench_tracker_tolerance.py " + " ".join(sys.argv[1:])},
                      indent=2))
