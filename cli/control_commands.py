@@ -30,8 +30,8 @@ def control_options(func):
                           "error reduction they predicted (the NJF controller's trust region)."),
         click.option("--damping-patience", type=click.IntRange(min=0), default=0,
                      help="Start the grown damping again after this many steps in a row at its cap (0: never). "
-                          "An experiment for noisy trackers: it helped poppy's square at 0.1 px of noise, not MIT "
-                          "(docs/control.md)."),
+                          "An experiment for noisy trackers: with the old trust region (--judge-sigmas 0) it helped "
+                          "poppy's square at 0.1 px of noise, not MIT (docs/control.md)."),
         click.option("--judge-sigmas", type=click.FloatRange(min=0), default=2.0,
                      help="The trust region grows the damping after a step only if it fell short of its predicted "
                           "error reduction by more than this many standard errors of the measured reduction (0: "
