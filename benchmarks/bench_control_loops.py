@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_tracker_tolerance import aggregate, parse_params, summary  # noqa: E402
+from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
 
@@ -41,20 +41,17 @@ def main() -> None:
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
     controllers = ("njf",) if args.no_baseline else ("njf", "broyden")
-    overrides = {} if args.track_scale is None else {"track_scale": args.track_scale}
-    loops, track_size, started = {name: [] for name in controllers}, None, time.perf_counter()
+    loops, started = {name: [] for name in controllers}, time.perf_counter()
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="lk",
-                              scenarios=(args.scenario,), params=params, **overrides)
-        track_size = document.get("track_resolution", track_size)
-        entry = document["scenarios"][args.scenario]
-        for name, result in (("njf", entry), ("broyden", entry.get("baseline"))):
-            if name in controllers:
-                loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
-                print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
+                              scenarios=(args.scenario,), params=params, track_scale=args.track_scale)
+        for name, result in controller_results(document["scenarios"][args.scenario], controllers):
+            loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
+            print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
-              "seeds": seeds, "track_scale": args.track_scale, "track_resolution": track_size, "params": params.to_json(),
+              "seeds": seeds, "track_scale": args.track_scale, "track_resolution": document["track_resolution"],
+              "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
     if "broyden" in controllers:
         report["baseline"] = aggregate(loops["broyden"])

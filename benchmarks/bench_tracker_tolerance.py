@@ -64,6 +64,14 @@ def summary(seed: int, result: dict) -> dict:
             "stop_reason": result["stop_reason"]}
 
 
+def controller_results(entry: dict, controllers: tuple[str, ...]):
+    """(name, result) of each controller that ran, from one scenario's entry of the control metrics
+    (the NJF loop's figures at its top level, the baseline's under ``baseline``)."""
+    for name, result in (("njf", entry), ("broyden", entry.get("baseline"))):
+        if name in controllers:
+            yield name, result
+
+
 def aggregate(loops: list[dict]) -> dict:
     return {"mean_final_marker_error_mm": float(np.mean([loop["final_marker_error_mm"] for loop in loops])),
             "reached": sum(loop["stop_reason"] == "reached" for loop in loops), "loops": loops}
@@ -90,11 +98,10 @@ def main() -> None:
                                   params=params, oracle_error=OracleError(shrink, noise, seed),
                                   track_scale=args.track_scale)
             clean = document["scenarios"]["clean"]
-            for name, result in (("njf", clean), ("broyden", clean.get("baseline"))):
-                if name in controllers:
-                    loops[name].append(summary(seed, result))
-                    print(json.dumps({"controller": name, "shrink": shrink, "noise_px": noise} | loops[name][-1]),
-                          file=sys.stderr, flush=True)
+            for name, result in controller_results(clean, controllers):
+                loops[name].append(summary(seed, result))
+                print(json.dumps({"controller": name, "shrink": shrink, "noise_px": noise} | loops[name][-1]),
+                      file=sys.stderr, flush=True)
         row = {"shrink": shrink, "noise_px": noise} | aggregate(loops["njf"])
         if args.baseline:
             row["baseline"] = aggregate(loops["broyden"])
