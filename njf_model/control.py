@@ -89,7 +89,7 @@ class ControlParams:
     # and its gate: the corrected Jacobians are used only while they have predicted the tracked motion
     # better than the model's alone. Always on, 0.2 helped poppy, whose distal Jacobians are poor, and
     # stalled the finger, whose Jacobians need no help; gated, it kept most of the one and all of the other
-    # (docs/control.md, "The gated correction").
+    # (docs/control-history.md, "The gated correction").
     correction: float = 0.2
     gate_correction: bool = True   # False: use the corrected Jacobians as soon as they are learnt
     correction_memory: float = 0.7  # decay per step of the two prediction errors the gate compares
