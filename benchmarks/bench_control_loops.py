@@ -23,9 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
+from njf_model.closed_loop import SCENARIOS  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
-
-SCENARIOS = ("clean", "occluded", "background")
 
 
 def main() -> None:
