@@ -1,8 +1,9 @@
 """Where a run's held-out depth error on the robot is: silhouette, depth edges or the links' inside.
 
-    python benchmarks/bench_depth_regions.py RUN --dataset D [--step N] [--samples 4] [--threads 1]
+    python benchmarks/bench_depth_regions.py RUN --dataset D [--step N] [--samples 4] [--split test] [--threads 1]
 
-Each held-out sample is encoded from each of its cameras and rendered into that same camera (as
+``--split train`` scores training samples instead, to tell underfitting from poor generalisation.
+Each sample is encoded from each of its cameras and rendered into that same camera (as
 `njf eval-depth-flow --views input` does). Every robot pixel with the sim's robot depth is put in
 one region: `silhouette` (a 4-neighbour is off the robot), `depth_edge` (a 4-neighbour on the robot
 lies over 2 cm away in depth: one link in front of another) or `interior`. Per region: its share of
@@ -55,9 +56,11 @@ def regions(robot: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
-    parser.add_argument("--dataset", type=Path, required=True, help="A sim capture with shards (its held-out split).")
+    parser.add_argument("--dataset", type=Path, required=True, help="A sim capture with shards.")
+    parser.add_argument("--split", default="test", choices=("test", "train"),
+                        help="Which split's samples: the held-out ones, or training ones (does the model fit them?).")
     parser.add_argument("--step", type=int, help="The checkpoint's step [default: the latest].")
-    parser.add_argument("--samples", type=int, default=4, help="Held-out samples, spread as eval-depth-flow spreads them.")
+    parser.add_argument("--samples", type=int, default=4, help="Samples, spread over the split as eval-depth-flow spreads them.")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -66,12 +69,12 @@ def main() -> None:
     except NjfError as error:
         parser.error(str(error))
     model = TrainedModel.load(args.run, checkpoint)
-    evaluator = Evaluator(model, args.dataset, EvalOptions(split="test", views="input", max_samples=args.samples))
+    evaluator = Evaluator(model, args.dataset, EvalOptions(split=args.split, views="input", max_samples=args.samples))
     if not evaluator.has_truth:
         sys.exit(f"error: {args.dataset} has no sim ground truth (groundtruth/); use a capture from `njf capture sim`")
     signed: dict[str, list[np.ndarray]] = {name: [] for name in REGIONS}
     by_link: dict[str, list[np.ndarray]] = {}
-    for sample in evaluation_samples(evaluator.folder, "test", args.samples):
+    for sample in evaluation_samples(evaluator.folder, args.split, args.samples):
         episode_truth = evaluator.truth(sample.episode)
         truth = episode_truth.observation(sample.step)
         for i in range(len(sample.camera_ids)):
@@ -106,7 +109,7 @@ def main() -> None:
     print(json.dumps({"benchmark": "depth_regions", "machine": machine(),
                       "command": "python benchmarks/bench_depth_regions.py " + " ".join(sys.argv[1:]),
                       "run": str(args.run), "checkpoint_step": model.step, "dataset": str(args.dataset),
-                      "samples": args.samples, "robot_pixels": int(pooled.size), "mean_mm": float(pooled.mean()),
+                      "split": args.split, "samples": args.samples, "robot_pixels": int(pooled.size), "mean_mm": float(pooled.mean()),
                       "median_mm": float(np.median(pooled)), "worst_5pct_error_share": float(worst.sum() / pooled.sum()),
                       "regions": result, "links": links}, indent=1))
 
