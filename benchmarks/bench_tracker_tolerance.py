@@ -3,13 +3,15 @@ the way a tracker errs, against the final marker error it reaches.
 
     python benchmarks/bench_tracker_tolerance.py RUN --task square [--seeds 0,1,2]
         [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16] [--baseline] [--track-scale S]
+        [--scenario clean]
 
 Each error ``SHRINK:NOISE`` reports every point at ``target + SHRINK (true - target)`` plus Gaussian
 noise of NOISE model px per axis and step (njf_model.closed_loop.OracleError): SHRINK < 1 is the
 bias Lucas-Kanade has on a thin link over a textured table (benchmarks/bench_tracking.py measures
 how much of the motion it recovers), NOISE its jitter. ``1:0`` is the exact oracle. The NJF
 controller runs with the defaults (``--set NAME=VALUE`` changes a ControlParams field), in the clean
-scene, one loop per seed; with ``--baseline`` the Broyden baseline runs on the same corrupted points.
+scene (``--scenario``: another, e.g. ``background``, which measures the model's robustness to the change
+apart from the tracker's), one loop per seed; with ``--baseline`` the Broyden baseline runs on the same corrupted points.
 ``--track-scale`` overrides the task's tracking resolution, which also places the reference points
 (a 3-px grid at that resolution), so the loops at two scales control different points.
 Prints one JSON object naming the machine; evaluation only.
@@ -30,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from machine import machine  # noqa: E402
 from njf_data.errors import NjfError  # noqa: E402
-from njf_model.closed_loop import OracleError  # noqa: E402
+from njf_model.closed_loop import SCENARIOS, OracleError  # noqa: E402
 from njf_model.config import convert_setting  # noqa: E402
 from njf_model.control import ControlParams  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
@@ -86,6 +88,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--baseline", action="store_true", help="also run the Broyden baseline")
     parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
+    parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -96,9 +99,9 @@ def main() -> None:
         for seed in seeds:
             document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="oracle",
                                   params=params, oracle_error=OracleError(shrink, noise, seed),
-                                  track_scale=args.track_scale)
-            clean = document["scenarios"]["clean"]
-            for name, result in controller_results(clean, controllers):
+                                  track_scale=args.track_scale, scenarios=(args.scenario,))
+            scenario = document["scenarios"][args.scenario]
+            for name, result in controller_results(scenario, controllers):
                 loops[name].append(summary(seed, result))
                 print(json.dumps({"controller": name, "shrink": shrink, "noise_px": noise} | loops[name][-1]),
                       file=sys.stderr, flush=True)
@@ -107,7 +110,8 @@ def main() -> None:
             row["baseline"] = aggregate(loops["broyden"])
         rows.append(row)
     print(json.dumps({"benchmark": "tracker_tolerance", "machine": machine(), "run": str(args.run),
-                      "checkpoint_step": document["checkpoint_step"], "task": args.task, "seeds": seeds,
+                      "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
+                      "seeds": seeds,
                       "track_resolution": document["track_resolution"],
                       "params": params.to_json(), "wall_s": time.perf_counter() - started, "errors": rows,
                       "command": "python benchmarks/bench_tracker_tolerance.py " + " ".join(sys.argv[1:])},
