@@ -149,7 +149,17 @@ def load_config(path: Path | None = None, overrides: list[str] | None = None) ->
         if not sep:
             raise NjfError(f"override {item!r} is not key=value (e.g. steps=200 or model.width=96)")
         _set(config, key.strip(), value.strip())
+    _check_shares(config)
     return config
+
+
+def _check_shares(config: TrainConfig) -> None:
+    """Probabilities and fractions must lie in [0, 1]; say which one does not."""
+    for item in dataclasses.fields(config):
+        if item.name.endswith(("_probability", "_fraction")):
+            value = getattr(config, item.name)
+            if not 0.0 <= value <= 1.0:
+                raise NjfError(f"setting {item.name}={value} must lie between 0 and 1")
 
 
 def to_json(config: TrainConfig) -> dict:

@@ -260,6 +260,13 @@ def test_encoder_widths_must_be_multiples_of_eight(shards: Path, tmp_path: Path,
     assert not (tmp_path / "bad").exists()
 
 
+def test_a_probability_outside_zero_to_one_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set",
+               "background_probability=1.5", "--quiet") == 1
+    assert "background_probability=1.5 must lie between 0 and 1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def _without_group_norm(encoder: ImageEncoder) -> ImageEncoder:
     """The encoder with its GroupNorms replaced by identities: their statistics span the whole image,
     so a changed pixel would reach every feature through them, hiding the convolutions' own reach."""
