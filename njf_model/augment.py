@@ -4,6 +4,11 @@ Only the input image is perturbed; the supervision targets stay the undisturbed
 observations. Backgrounds are replaced through the robot mask by procedural textures
 (smooth colour noise, stripes, checkers) and random patches are laid over the foreground,
 standing in for the paper's COCO crops without any download.
+
+A replaced background also takes away what the scene tells about geometry: the table's plane
+and texture say where the camera is and how large things are. Recolouring the background
+instead (a random two-colour map of its brightness) keeps its edges, texture and shading and
+changes only its colours.
 """
 
 from __future__ import annotations
@@ -33,17 +38,33 @@ def _procedural_texture(height: int, width: int, generator: torch.Generator) -> 
     return colours[0] * pattern[..., None] + colours[1] * (1 - pattern[..., None])
 
 
+def _recolour(image: Tensor, generator: torch.Generator) -> Tensor:
+    """(H, W, 3) float in [0, 1] with the same brightness pattern mapped between two random colours."""
+    brightness = image.mean(dim=-1, keepdim=True)
+    low, high = brightness.min(), brightness.max()
+    brightness = (brightness - low) / (high - low).clamp(min=1e-6)
+    dark, light = torch.rand(2, 3, generator=generator)
+    return dark + brightness * (light - dark)
+
+
 @shaped
 def randomise_input(images: UInt8[Tensor, "B H W 3"], masks: Bool[Tensor, "B H W"], generator: torch.Generator, *,
                     background_probability: float = 0.5, patch_probability: float = 0.5,
-                    max_patches: int = 3) -> UInt8[Tensor, "B H W 3"]:
-    """Randomised copies of the input images; the robot (mask) is kept, its surroundings change."""
+                    recolour_probability: float = 0.0, max_patches: int = 3) -> UInt8[Tensor, "B H W 3"]:
+    """Randomised copies of the input images; the robot (mask) is kept, its surroundings change.
+
+    Each image's background is replaced with ``background_probability``; an image whose background
+    was not replaced is recoloured with ``recolour_probability``. At 0 no random number is drawn
+    for the recolouring, so runs without it keep their random stream.
+    """
     out = images.float() / 255.0
     batch, height, width, _ = images.shape
     for b in range(batch):
         if float(torch.rand(1, generator=generator)) < background_probability:
             texture = _procedural_texture(height, width, generator)
             out[b] = torch.where(masks[b, ..., None], out[b], texture)
+        elif recolour_probability > 0 and float(torch.rand(1, generator=generator)) < recolour_probability:
+            out[b] = torch.where(masks[b, ..., None], out[b], _recolour(out[b], generator))
         if float(torch.rand(1, generator=generator)) < patch_probability:
             for _ in range(int(torch.randint(1, max_patches + 1, (1,), generator=generator))):
                 h = int(torch.randint(height // 8, height // 3 + 1, (1,), generator=generator))

@@ -91,7 +91,7 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
                depth_sigma: float, background_probability: float, patch_probability: float,
                generator: torch.Generator, input_view_fraction: float = 0.0,
                box: tuple[torch.Tensor, torch.Tensor] | None = None, large_inputs: bool = False,
-               moving_fraction: float = 0.0) -> StepBatch:
+               moving_fraction: float = 0.0, recolour_probability: float = 0.0) -> StepBatch:
     """One step's batch from collated loader tensors (B timesteps of C cameras).
 
     With ``box`` (low, high world corners, see :mod:`njf_model.bounds`) each ray is sampled
@@ -110,7 +110,7 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     else:
         images, masks = batch["rgb"][rows, inputs], batch["mask"][rows, inputs]
     input_images = randomise_input(images, masks, generator, background_probability=background_probability,
-                                   patch_probability=patch_probability)
+                                   patch_probability=patch_probability, recolour_probability=recolour_probability)
     pixels = torch.stack([_pick_pixels(batch["mask"][b, targets[b]], rays, robot_fraction, generator,
                                        batch["flow"][b, targets[b]], moving_fraction) for b in range(size)])
     x, y = pixels[..., 0], pixels[..., 1]

@@ -65,6 +65,7 @@ class TrainConfig:
     jacobian_phase_start: int | None = None  # from this step on, train only the Jacobian head on the flow loss
     background_probability: float = 0.5
     patch_probability: float = 0.3
+    recolour_probability: float = 0.0  # background recoloured (not replaced) through the mask (augment.py)
     shuffle_buffer: int = 32
     loader_cache_mb: float = 2048  # decoded training samples kept in memory after their first epoch (0: none)
     checkpoint_every: int = 500

@@ -275,7 +275,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                            robot_fraction=config.robot_ray_fraction, coarse=config.coarse_samples,
                            fine=config.fine_samples, near=near, far=far, depth_sigma=config.depth_sigma_m,
                            background_probability=config.background_probability,
-                           patch_probability=config.patch_probability, generator=generator,
+                           patch_probability=config.patch_probability,
+                           recolour_probability=config.recolour_probability, generator=generator,
                            input_view_fraction=config.input_view_fraction, box=box_tensors,
                            large_inputs=config.model.input_crop, moving_fraction=config.moving_ray_fraction)
         losses = model(batch)
