@@ -51,6 +51,10 @@ def control_options(func):
         click.option("--tracking", type=click.Choice(["lk", "oracle"]), default="lk",
                      help="lk: the loop's tracker; oracle: the sim's true point positions (measures the "
                           "controller apart from the tracker; sim only, never a deployable setting)."),
+        click.option("--seed", type=int, default=0, show_default=True,
+                     help="Seed of the loop: the sim robot's noise (backlash, jitter) in the loop and in the filmed reference. "
+                          "A loop's outcome varies with it by 10-20 mm on poppy; benchmarks/bench_control_loops.py "
+                          "runs several."),
         click.option("--out", type=click.Path(path_type=Path, file_okay=False),
                      help="Folder for the metrics JSON, plots and contact sheet (default: RUN/control)."),
         click.option("--quiet", is_flag=True, help="No progress output."),
@@ -62,7 +66,7 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
-         min_points, max_step, correction, always_correct, tracking, out, quiet, as_json, scenarios, controllers):
+         min_points, max_step, correction, always_correct, tracking, seed, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -76,7 +80,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                            correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
-                                 progress=progress, tracking=tracking)
+                                 progress=progress, tracking=tracking, seed=seed)
     paths = write_pictures(document, pictures, out or run / "control")
     return document, paths
 

@@ -86,7 +86,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))), model.input_resolution)
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
-                "track_resolution": list(views.track_size), "tracking": tracking, "params": params.to_json(),
+                "track_resolution": list(views.track_size), "tracking": tracking, "seed": seed,
+                "params": params.to_json(),
                 **({"oracle_error": oracle_error.to_json()} if oracle_error is not None else {}),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),

@@ -369,6 +369,15 @@ def test_an_unreachable_target_stops_at_the_step_limit_with_a_report(finger_run,
     assert np.isfinite(clean["final_marker_error_mm"])
 
 
+def test_the_loop_seed_is_taken_and_recorded(finger_run, tmp_path: Path, capsys) -> None:
+    dataset, run = finger_run
+    task = write_task(tmp_path, max_steps=2)
+    for seed in (0, 3):
+        assert njf("control", run, "--task", task, "--dataset", dataset, "--seed", str(seed),
+                   "--out", tmp_path / f"out{seed}", "--json") == 0
+        assert json.loads(capsys.readouterr().out)["seed"] == seed
+
+
 def test_an_unknown_task_is_one_clear_error(finger_run, capsys) -> None:
     dataset, run = finger_run
     assert njf("control", run, "--task", "juggle", "--dataset", dataset) == 1
