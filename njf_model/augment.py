@@ -5,10 +5,11 @@ observations. Backgrounds are replaced through the robot mask by procedural text
 (smooth colour noise, stripes, checkers) and random patches are laid over the foreground,
 standing in for the paper's COCO crops without any download.
 
-A replaced background also takes away what the scene tells about geometry: the table's plane
-and texture say where the camera is and how large things are. Recolouring the background
-instead (a random two-colour map of its brightness) keeps its edges, texture and shading and
-changes only its colours.
+Recolouring the background instead (``recolour_probability``: a random two-colour map of its
+brightness) keeps the table's edges, texture and shading, which tell where the camera is and
+how large things are, and changes only its colours. On poppy it slowed fitting about as much as
+replacement did, so lost table geometry is not what makes randomised inputs slow to fit
+(docs/benchmarks.md, "Recolouring the input's background").
 """
 
 from __future__ import annotations
