@@ -38,8 +38,8 @@ def test_recoloured_background_keeps_its_pattern_and_the_robot():
     for b in range(images.shape[0]):
         before = images[b][~masks[b]].float().mean(dim=-1)
         after = out[b][~masks[b]].float()
-        # The checkers survive: the new colours are a fixed map of the old brightness, so the two
-        # checker squares stay two distinct colours.
+        # The checkers survive: the new colours are a fixed map of the old brightness, so every
+        # square of one checker colour gets one and the same new colour.
         dark, light = after[before < before.mean()], after[before >= before.mean()]
         assert torch.allclose(dark, dark[0].expand_as(dark), atol=1)
         assert torch.allclose(light, light[0].expand_as(light), atol=1)
