@@ -2,11 +2,12 @@
 on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
-        [--scenario clean] [--track-scale S] [--set NAME=VALUE] [--no-baseline]
+        [--scenario clean] [--track-scale S] [--max-advance N] [--set NAME=VALUE] [--no-baseline]
 
 One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame, as
 `njf eval-control` runs it); ``--track-scale`` overrides the task's tracking resolution (its
-``track_scale``, else 2.5 times the run's), ``--set NAME=VALUE`` changes a ControlParams field as in
+``track_scale``, else 2.5 times the run's), ``--max-advance`` the task's ``max_advance`` (the most
+reference steps advanced on one frame), ``--set NAME=VALUE`` changes a ControlParams field as in
 benchmarks/bench_tracker_tolerance.py. The loops' spread is large (10-20 mm on poppy), so compare
 means over the same seeds. Prints one JSON object naming the machine; evaluation only.
 """
@@ -34,6 +35,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
     parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
+    parser.add_argument("--max-advance", type=int, help="most reference steps advanced per frame [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
     args = parser.parse_args()
@@ -43,13 +45,15 @@ def main() -> None:
     loops, started = {name: [] for name in controllers}, time.perf_counter()
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="lk",
-                              scenarios=(args.scenario,), params=params, track_scale=args.track_scale)
+                              scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
+                              max_advance=args.max_advance)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
             print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
-              "seeds": seeds, "track_scale": args.track_scale, "track_resolution": document["track_resolution"],
+              "seeds": seeds, "track_scale": args.track_scale, "max_advance": document["max_advance"],
+              "track_resolution": document["track_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
     if "broyden" in controllers:

@@ -67,6 +67,10 @@ class Task:
     advance_px: float = 1.0
     final_px: float = 0.3
     max_steps: int = 150
+    # The most reference steps the loop advances on one frame (0: as many as are under advance_px). A
+    # tracker that reports part of the way still to go reads a dense reference's next steps as reached
+    # too, and the loop runs many steps ahead of the robot without sending a command.
+    max_advance: int = 0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -80,8 +84,8 @@ class Task:
         for _ in range(max(0, int(data.get("interpolate", 0)))):  # halve every interval, this many times
             middles = (commands[:-1] + commands[1:]) / 2
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
-        keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "points", "track_scale",
-                "description"}
+        keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance", "points",
+                "track_scale", "description"}
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -422,6 +426,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     baseline = BroydenController(len(reference.tracks), len(u), broyden, params) if controller == "broyden" else None
     result, k, times = LoopResult(controller), 0, {"track": [], "encode": [], "render": [], "solve": [], "total": []}
     snap_at = set(np.linspace(0, task.max_steps, snapshots).astype(int).tolist())
+    advanced = 0  # reference steps advanced on the current frame
     while True:
         step, rgb = result.steps, world.frame()
         # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
@@ -443,6 +448,8 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
         done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.mean() >= MIN_VISIBLE
+        if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
+            done = False  # this frame has advanced its share: a command towards the new target first
         last = (done and k == K_ref - 1) or step == task.max_steps
         if last and result.snapshots[-1][0] != step:
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
@@ -451,7 +458,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             if k == K_ref - 1:
                 result.reached, result.stop_reason = True, "reached"
                 break
-            k += 1
+            k, advanced = k + 1, advanced + 1
             continue  # the next target from the same frame: no command was sent, no step spent
         if step == task.max_steps:
             break
@@ -473,7 +480,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         times["track"].append(t_track)
         u = np.clip(u + du, -1.0, 1.0)
         world.send(u)
-        result.steps += 1
+        result.steps, advanced = result.steps + 1, 0
     result.reference_steps_done = len(result.per_step_marker_error_mm)
     result.final_markers = world.markers.positions(world.robot)
     result.final_joints = world.robot.joint_positions()

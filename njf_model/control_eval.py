@@ -67,7 +67,8 @@ def _tracking_summary(trace: list) -> dict:
 def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean",), controllers=("njf", "broyden"),
             params: ControlParams = ControlParams(), max_steps: int | None = None, targets: str | None = None,
             track_scale: float | None = None, seed: int = 0, threads: int = 1, progress=None,
-            tracking: str = "lk", oracle_error: OracleError | None = None) -> tuple[dict, dict]:
+            tracking: str = "lk", oracle_error: OracleError | None = None,
+            max_advance: int | None = None) -> tuple[dict, dict]:
     """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
     ``tracking="oracle"`` gives both controllers the sim's true point positions instead of the
     tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
@@ -78,7 +79,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     dataset_root = Path(dataset or model.meta["dataset"])
     manifest = Dataset.open(dataset_root).manifest
     task = load_task(task_name, manifest.robot.name)
-    task = replace(task, **({"max_steps": max_steps} if max_steps else {}), **({"targets": targets} if targets else {}))
+    task = replace(task, **({"max_steps": max_steps} if max_steps else {}), **({"targets": targets} if targets else {}),
+                   **({"max_advance": max_advance} if max_advance is not None else {}))
     capture = manifest.cameras[0]
     camera = camera or task.camera
     size = tuple(model.resolution)
@@ -90,6 +92,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "params": params.to_json(),
                 **({"oracle_error": oracle_error.to_json()} if oracle_error is not None else {}),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
+                "max_advance": task.max_advance,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
     pictures = {}

@@ -307,6 +307,23 @@ def test_closed_loop_on_the_finger_reduces_the_distance_to_goal(finger_run, tmp_
     assert paths["plot_clean"].stat().st_size > 0 and paths["sheet_clean"].stat().st_size > 0
 
 
+def test_max_advance_limits_the_reference_steps_advanced_on_one_frame(finger_run, tmp_path: Path) -> None:
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    # Every reference step but the last reads as reached (advance_px is huge): without a limit the
+    # loop runs to the last one on its first frame; with one, a frame advances at most one step.
+    task = str(write_task(tmp_path, advance_px=1e3, max_steps=3, interpolate=3))
+    ahead = {}
+    for limit in (0, 1):
+        document, _ = control(run, task, dataset=dataset, tracking="oracle", controllers=("njf",), max_advance=limit)
+        assert document["max_advance"] == limit
+        trace = document["scenarios"]["clean"]["distance_to_goal"]
+        ahead[limit] = max(t["reference_step"] - t["step"] for t in trace)
+    assert ahead[0] == 8  # all nine reference steps' last one, on frame 0
+    assert ahead[1] == 1
+
+
 def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path) -> None:
     from njf_model.control_eval import control
 
