@@ -3,7 +3,7 @@ the way a tracker errs, against the final marker error it reaches.
 
     python benchmarks/bench_tracker_tolerance.py RUN --task square [--seeds 0,1,2]
         [--errors 1:0,1:0.1,1:0.3,0.7:0,0.5:0] [--set max_damping_scale=16] [--baseline] [--track-scale S]
-        [--scenario clean]
+        [--scenario clean] [--max-advance N]
 
 Each error ``SHRINK:NOISE`` reports every point at ``target + SHRINK (true - target)`` plus Gaussian
 noise of NOISE model px per axis and step (njf_model.closed_loop.OracleError): SHRINK < 1 is the
@@ -14,6 +14,7 @@ scene (``--scenario``: another, e.g. ``background``, which measures the model's 
 apart from the tracker's), one loop per seed; with ``--baseline`` the Broyden baseline runs on the same corrupted points.
 ``--track-scale`` overrides the task's tracking resolution, which also places the reference points
 (a 3-px grid at that resolution), so the loops at two scales control different points.
+``--max-advance`` overrides the task's ``max_advance`` (the most reference steps advanced on one frame).
 Prints one JSON object naming the machine; evaluation only.
 """
 
@@ -89,6 +90,7 @@ def main() -> None:
     parser.add_argument("--baseline", action="store_true", help="also run the Broyden baseline")
     parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
     parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
+    parser.add_argument("--max-advance", type=int, help="most reference steps advanced per frame [default: the task's]")
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -99,7 +101,8 @@ def main() -> None:
         for seed in seeds:
             document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="oracle",
                                   params=params, oracle_error=OracleError(shrink, noise, seed),
-                                  track_scale=args.track_scale, scenarios=(args.scenario,))
+                                  track_scale=args.track_scale, scenarios=(args.scenario,),
+                                  max_advance=args.max_advance)
             scenario = document["scenarios"][args.scenario]
             for name, result in controller_results(scenario, controllers):
                 loops[name].append(summary(seed, result))
@@ -111,7 +114,7 @@ def main() -> None:
         rows.append(row)
     print(json.dumps({"benchmark": "tracker_tolerance", "machine": machine(), "run": str(args.run),
                       "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
-                      "seeds": seeds,
+                      "seeds": seeds, "max_advance": document["max_advance"],
                       "track_resolution": document["track_resolution"],
                       "params": params.to_json(), "wall_s": time.perf_counter() - started, "errors": rows,
                       "command": "python benchmarks/bench_tracker_tolerance.py " + " ".join(sys.argv[1:])},
