@@ -130,7 +130,8 @@ def control_command(app: AppContext, run: Path, **options) -> None:
 @run_argument
 @control_options
 @click.option("--scenarios", default="clean,occluded,background", show_default=True,
-              help="Comma-separated: clean, occluded (posts between camera and robot), background (another table).")
+              help="Comma-separated: clean, occluded (posts between camera and robot), background (another table "
+                   "colour), texture (another table texture).")
 @click.option("--no-baseline", is_flag=True, help="Skip the Broyden baseline.")
 @click.pass_obj
 def eval_control(app: AppContext, run: Path, scenarios: str, no_baseline: bool, **options) -> None:

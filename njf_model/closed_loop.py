@@ -46,7 +46,7 @@ from njf_model.broyden import BroydenController, BroydenParams  # noqa: E402
 from njf_model.control import ControlParams, JacobianController, surface_jacobians  # noqa: E402
 
 TASKS_DIR = Path(__file__).parent / "tasks"
-SCENARIOS = ("clean", "occluded", "background")
+SCENARIOS = ("clean", "occluded", "background", "texture")
 SETTLE_S = 0.6  # sim seconds the robot gets to move after each command
 FINGERTIP_PREFIX = "fingertip"  # markers (sites njf_marker_fingertip_*) that the fingertip error uses
 # A reference step counts as reached only while this fraction of its points is tracked. Not a half:
@@ -123,6 +123,23 @@ def _occluders(scene, camera) -> list[dict]:
     return posts
 
 
+def _retexture_table(model) -> None:
+    """Another table texture, not only another colour: the table's grey noise becomes a patchwork of
+    randomly coloured 1 cm squares under a white material (what the training's background replacement
+    is meant to make the model indifferent to). Before the renderer is made, which uploads textures."""
+    texture = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "njf_table_noise")
+    material = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "njf_table")
+    if texture < 0 or material < 0:
+        return  # a robot with its own floor has no njf table
+    width, height = int(model.tex_width[texture]), int(model.tex_height[texture])
+    channels, start = int(model.tex_nchannel[texture]), int(model.tex_adr[texture])
+    block = max(1, width // 4)  # 4 squares across one 4 cm repeat of the texture
+    colours = np.random.default_rng(0).uniform(0.1, 0.95, size=(-(-height // block), -(-width // block), channels))
+    image = np.repeat(np.repeat(colours, block, axis=0), block, axis=1)[:height, :width]
+    model.tex_data[start:start + width * height * channels] = (image * 255).astype(np.uint8).ravel()
+    model.mat_rgba[material] = [1.0, 1.0, 1.0, 1.0]
+
+
 class SimWorld:
     """The sim robot and one rig camera, as the dataset's rig placed it."""
 
@@ -143,6 +160,8 @@ class SimWorld:
             table = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_MATERIAL, "njf_table")
             if table >= 0:
                 scene.model.mat_rgba[table] = [0.3, 0.45, 0.75, 1.0]
+        if scenario == "texture":
+            _retexture_table(scene.model)
         self.scene, self.scenario = scene, scenario
         self.camera = make_rig(scene, count, width, height)[ids.index(camera)]
         self.markers = Markers.for_scene(scene)

@@ -365,6 +365,20 @@ def test_a_track_scale_given_by_the_caller_overrides_the_tasks(finger_run, tmp_p
         assert document["track_resolution"] == [expected * width, expected * height]
 
 
+def test_the_texture_scenario_changes_the_table_and_not_the_robot() -> None:
+    from njf_model.closed_loop import SimWorld
+
+    frames = {}
+    for scenario in ("clean", "texture"):
+        world = SimWorld("finger", "cam02", 3, 128, 96, scenario)
+        frames[scenario] = world.renderer.render(world.robot.data, world.camera, depth=False, segmentation=True)
+        world.close()
+    difference = np.abs(frames["texture"].rgb.astype(float) - frames["clean"].rgb.astype(float)).max(-1)
+    robot = frames["clean"].segmentation >= 0
+    assert robot.any() and (difference[robot] <= 2).mean() > 0.95  # the robot is drawn as before
+    assert (difference[~robot] > 12).mean() > 0.3  # much of what is not the robot (the table) changed
+
+
 def test_the_truth_is_read_at_a_resolution_the_sim_can_render() -> None:
     from njf_model.closed_loop import truth_camera
     from njf_data.sim.scene import MAX_RENDER_SIZE
