@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from njf_data.dataset import Dataset
+from njf_data.errors import NjfError
 from njf_data.jsonio import validate
 from njf_model.closed_loop import (OracleError, SimWorld, Views, lift_reference, load_task, make_reference,
                                    model_camera, oracle_reference, run_loop)
@@ -74,6 +75,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
     ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates.
     ``track_scale`` (tracking resolution / the run's) overrides the task's, whose default is 2.5."""
+    if "njf" not in controllers:  # the metrics document is the NJF loop's, with the baseline beside it
+        raise NjfError(f"controllers {tuple(controllers)!r} must include 'njf': the baseline is reported beside it")
     torch.set_num_threads(threads)  # one: on a busy 2-core machine two threads are 3-6x slower (docs/control.md)
     model = TrainedModel.load(run)
     dataset_root = Path(dataset or model.meta["dataset"])

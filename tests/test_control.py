@@ -354,6 +354,15 @@ def test_a_made_up_tracker_error_shrinks_what_the_oracle_reports(finger_run, tmp
         control(run, task, dataset=dataset, tracking="lk", controllers=("njf",), oracle_error=OracleError(0.5))
 
 
+def test_a_loop_without_the_njf_controller_is_one_clear_error(finger_run, tmp_path: Path) -> None:
+    from njf_data.errors import NjfError
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    with pytest.raises(NjfError, match="must include 'njf'"):
+        control(run, str(write_task(tmp_path, max_steps=2)), dataset=dataset, controllers=("broyden",))
+
+
 def test_a_track_scale_given_by_the_caller_overrides_the_tasks(finger_run, tmp_path: Path) -> None:
     from njf_model.control_eval import control
 
