@@ -231,6 +231,16 @@ class Reference:
     commands: np.ndarray           # (K, n) normalised
     world_points: np.ndarray | None = None  # (N, K, 3) for 3D targets
     truth: PointTruth | None = None  # the sim's truth about the points (evaluation, the oracle tracker)
+    on_robot: np.ndarray | None = None  # (N, K) bool: the run's field renders the robot at the point in frame k
+
+    def subset(self, rows: np.ndarray) -> Reference:
+        """The reference with only the points ``rows``."""
+        truth = self.truth
+        if truth is not None:
+            truth = PointTruth(truth.bodies[:, rows], truth.body_points[:, rows], truth.poses, truth.scale)
+        return replace(self, tracks=self.tracks[rows], truth=truth,
+                       world_points=None if self.world_points is None else self.world_points[rows],
+                       on_robot=None if self.on_robot is None else self.on_robot[rows])
 
 
 TRUTH_SCALE = 4  # the truth about tracked points is read at up to this many times the model's resolution
@@ -307,9 +317,11 @@ OCCLUSION_M = 0.01  # a body point this much behind the rendered surface is hidd
 
 
 def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int = 3,
-                   min_motion_px: float = 1.0, seed: int = 0, truth: bool = False) -> Reference:
+                   min_motion_px: float = 1.0, seed: int = 0, truth: bool = False,
+                   points: int | None = None) -> Reference:
     """Execute the task's commands in the sim, film them, and track points through the video.
-    ``truth``: also record the sim's truth about the points (:class:`PointTruth`)."""
+    ``truth``: also record the sim's truth about the points (:class:`PointTruth`); ``points``: keep
+    up to this many (default the task's), in a seeded random order."""
     world.robot = SimRobot(world.scene, seed=seed + 1000)  # the "teleoperation" session
     frames, images, markers, joints = [], [], [], []
     states = []  # the robot's joint positions per frame, for the truth
@@ -334,11 +346,36 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
     keep = np.flatnonzero((motion > min_motion_px * views.scale) & tracks.visible.all(axis=1))
     if keep.size == 0:
         raise NjfError(f"task {task.name}: nothing moves in the reference video of camera {world.camera.id}")
-    keep = np.random.default_rng(seed).permutation(keep)[:task.points]
+    keep = np.random.default_rng(seed).permutation(keep)[:points or task.points]
     positions = views.to_model(tracks.positions[keep])
     point_truth = PointTruth.lift(positions, world, states, views.model_size) if truth else None
     return Reference(frames, np.stack(images), positions, np.stack(markers), np.stack(joints), task.commands.copy(),
                      truth=point_truth)
+
+
+def keep_robot_points(reference: Reference, model, K, world_from_camera, count: int,
+                      min_opacity: float = 0.5) -> Reference:
+    """The ``count`` reference points that lie on the robot in the most reference frames, by the
+    run's own field, with ``on_robot`` (N, K) recording in which frames they do.
+
+    The reference's points are those its dense tracks move, and the flow drags some background
+    pixels beside the arm along with it: on poppy's square about half of them lie on the table in
+    any one frame. Matched from the reference frame such a point stays where it is in the live
+    frame, so it reads as arrived whatever the robot does, and the loop advances too early. The
+    field, encoding each reference frame once, says where the robot is along each point's ray."""
+    on_robot = np.zeros(reference.tracks.shape[:2], bool)
+    for k, image in enumerate(reference.images):
+        encoding = model.encode(image, K, world_from_camera)
+        *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera, reference.tracks[:, k],
+                                        model.near, model.far, coarse=model.coarse, fine=model.fine, box=model.box)
+        on_robot[:, k] = opacity.numpy() >= min_opacity
+    frames_on = on_robot.sum(axis=1)
+    if not frames_on.any():
+        raise NjfError("the run's field renders the robot at none of the reference points: "
+                       "is the run trained on this robot and camera?")
+    rows = np.argsort(-frames_on, kind="stable")[:count]
+    rows = np.sort(rows[frames_on[rows] > 0])
+    return replace(reference.subset(rows), on_robot=on_robot[rows])
 
 
 def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Reference:
@@ -353,7 +390,7 @@ def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Ref
                        np.repeat(truth.body_points[:1, on], frames, axis=0), truth.poses, truth.scale)
     camera = world.camera.scaled(*views.model_size)
     tracks = np.stack([first.project(k, truth.poses[k], camera) for k in range(frames)], axis=1)
-    return replace(reference, tracks=tracks, truth=first,
+    return replace(reference, tracks=tracks, truth=first, on_robot=None,
                    world_points=None if reference.world_points is None else reference.world_points[on])
 
 
@@ -453,6 +490,8 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
         points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views)
+        if tracking != "oracle" and reference.on_robot is not None:
+            visible = visible & reference.on_robot[:, k]
         t_track = time.perf_counter() - start
         targets = reference.tracks[:, k]
         if corruption is not None:
@@ -466,7 +505,9 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
                             | _against_truth(reference, k, truth, points, visible))
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
-        done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.mean() >= MIN_VISIBLE
+        expected = reference.on_robot[:, k].sum() if tracking != "oracle" and reference.on_robot is not None \
+            else len(visible)  # the points that could be seen: those on the robot in this reference frame
+        done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.sum() >= MIN_VISIBLE * expected
         if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
             done = False  # this frame has advanced its share: a command towards the new target first
         last = (done and k == K_ref - 1) or step == task.max_steps

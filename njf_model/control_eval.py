@@ -23,8 +23,8 @@ import torch
 from njf_data.dataset import Dataset
 from njf_data.errors import NjfError
 from njf_data.jsonio import validate
-from njf_model.closed_loop import (OracleError, SimWorld, Views, lift_reference, load_task, make_reference,
-                                   model_camera, oracle_reference, run_loop)
+from njf_model.closed_loop import (OracleError, SimWorld, Views, keep_robot_points, lift_reference, load_task,
+                                   make_reference, model_camera, oracle_reference, run_loop)
 from njf_model.control import ControlParams
 from njf_model.inference import TrainedModel
 
@@ -104,10 +104,12 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     # reference_robot_options); each loop runs with its scenario and the task's robot options.
     filmed = SimWorld.for_task(task, *rig, "clean", seed, reference=True)
     try:
-        reference = make_reference(filmed, task, views, seed=seed, truth=True)
-        if tracking == "oracle":
-            reference = oracle_reference(reference, filmed, views)
         K, pose = model_camera(filmed, model, dataset_root)  # the rig does not depend on options or scenario
+        if tracking == "oracle":
+            reference = oracle_reference(make_reference(filmed, task, views, seed=seed, truth=True), filmed, views)
+        else:  # twice the points the task wants, the half on the robot in the most frames kept
+            reference = make_reference(filmed, task, views, seed=seed, truth=True, points=2 * task.points)
+            reference = keep_robot_points(reference, model, K, pose, task.points)
         if task.targets == "3d":
             lift_reference(reference, model, K, pose)
     finally:

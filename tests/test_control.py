@@ -269,6 +269,32 @@ def test_broyden_learns_a_linear_plant() -> None:
     np.testing.assert_allclose(u, goal_u, atol=1e-3)
 
 
+def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
+    from njf_data.errors import NjfError
+    from njf_model.closed_loop import Reference, keep_robot_points
+
+    def half_wall(points: torch.Tensor) -> FieldOutputs:  # the wall of wall_query, only where x < 0
+        out = wall_query(points)
+        return FieldOutputs(out.density * (points[..., 0] < 0).float(), out.rgb, out.jacobian)
+
+    def model_of(query):
+        return SimpleNamespace(encode=lambda image, K, pose: None, field=SimpleNamespace(bind=lambda encoding: query),
+                               near=0.5, far=1.5, coarse=200, fine=32, box=None)
+
+    on, off = [5.0, 10.0], [25.0, 10.0]  # pixel x < 15.5 looks at x < 0
+    tracks = np.array([[on, on, on], [off, off, off], [on, on, off], [off, on, off]])  # (N=4, K=3, 2)
+    reference = Reference(gray=np.zeros((3, 24, 32)), images=np.zeros((3, 24, 32, 3)), tracks=tracks,
+                          markers=np.zeros((3, 1, 3)), joints=np.zeros((3, 2)), commands=np.zeros((3, 2)))
+    kept = keep_robot_points(reference, model_of(half_wall), K, POSE, count=2)
+    np.testing.assert_array_equal(kept.tracks, tracks[[0, 2]])  # the two on the robot in the most frames
+    np.testing.assert_array_equal(kept.on_robot, [[True, True, True], [True, True, False]])
+    kept = keep_robot_points(reference, model_of(half_wall), K, POSE, count=4)
+    assert len(kept.tracks) == 3  # a point the field never shows on the robot is dropped whatever the count
+    with pytest.raises(NjfError, match="none of the reference points"):
+        empty = lambda p: FieldOutputs(0 * wall_query(p).density, wall_query(p).rgb, wall_query(p).jacobian)  # noqa: E731
+        keep_robot_points(reference, model_of(empty), K, POSE, count=2)
+
+
 # --- the closed loop with a tiny trained finger run ---------------------------------------------
 
 @pytest.fixture(scope="module")
