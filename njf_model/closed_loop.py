@@ -402,20 +402,38 @@ LK_PARAMS = {"winSize": (21, 21), "maxLevel": 3,
              "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)}
 
 
-def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0):
-    """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
-    from reference frame k and checked by tracking back."""
+def _track_from(reference: Reference, k: int, live_gray: np.ndarray, views: Views, rows: np.ndarray, fb_px: float):
+    """Lucas-Kanade from reference frame k into the live frame and back for the points ``rows``:
+    (positions (R, 2) tracking px, passed (R,))."""
     ref = np.ascontiguousarray(reference.gray[k])
-    live_gray = np.ascontiguousarray(live_gray)
-    queries = views.to_track(reference.tracks[:, k]).astype(np.float32).reshape(-1, 1, 2)
+    queries = views.to_track(reference.tracks[rows, k]).astype(np.float32).reshape(-1, 1, 2)
     live, found, _ = cv2.calcOpticalFlowPyrLK(ref, live_gray, queries, None, **LK_PARAMS)
     back, found_back, _ = cv2.calcOpticalFlowPyrLK(live_gray, ref, live, None, **LK_PARAMS)
     height, width = live_gray.shape
     live = live.reshape(-1, 2)
     inside = (live[:, 0] >= 0) & (live[:, 0] <= width - 1) & (live[:, 1] >= 0) & (live[:, 1] <= height - 1)
     round_trip = np.linalg.norm(back.reshape(-1, 2) - queries.reshape(-1, 2), axis=1)
-    ok = (found.ravel() == 1) & (found_back.ravel() == 1) & inside & (round_trip < fb_px * views.scale)
-    return views.to_model(live), ok
+    return live, (found.ravel() == 1) & (found_back.ravel() == 1) & inside & (round_trip < fb_px * views.scale)
+
+
+def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0):
+    """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
+    from reference frame k and checked by tracking back.
+
+    When fewer than ``MIN_VISIBLE`` of them pass, the lost ones are looked for again from frame
+    k - 1: just after the loop advances, the robot still stands near the previous frame's pose, and
+    where that is far from frame k's (the finger's poses are), nearly every point can fail the check
+    from frame k at once. The loop would then see nothing and send nothing, for good. Both frames'
+    positions of a point are those of one chained track. Not for every lost point: on poppy's square
+    that made both controllers stall earlier (docs/control-history.md, thirtieth session)."""
+    live_gray = np.ascontiguousarray(live_gray)
+    everyone = np.arange(len(reference.tracks))
+    positions, ok = _track_from(reference, k, live_gray, views, everyone, fb_px)
+    lost = np.flatnonzero(~ok)
+    if k > 0 and ok.mean() < MIN_VISIBLE:
+        again, found = _track_from(reference, k - 1, live_gray, views, lost, fb_px)
+        positions[lost[found]], ok[lost[found]] = again[found], True
+    return views.to_model(positions), ok
 
 
 # --- the loop --------------------------------------------------------------------------------

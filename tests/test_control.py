@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -293,6 +294,25 @@ def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
     with pytest.raises(NjfError, match="none of the reference points"):
         empty = lambda p: FieldOutputs(0 * wall_query(p).density, wall_query(p).rgb, wall_query(p).jacobian)  # noqa: E731
         keep_robot_points(reference, model_of(empty), K, POSE, count=2)
+
+
+def test_points_lost_from_the_target_frame_are_found_from_the_frame_before() -> None:
+    import cv2
+
+    from njf_model.closed_loop import Reference, Views, locate
+
+    views = Views((32, 24), (128, 96))
+    texture = cv2.GaussianBlur(np.random.default_rng(0).uniform(0, 255, (96, 128)), (0, 0), 2).astype(np.uint8)
+    blank = np.full_like(texture, 128)  # frame 1 shows nothing Lucas-Kanade can hold on to
+    tracks = np.stack([np.array([[x, y] for x in (8.0, 16.0, 24.0) for y in (8.0, 16.0)])] * 2, axis=1)
+    reference = Reference(gray=np.stack([texture, blank]), images=np.zeros((2, 24, 32, 3)), tracks=tracks,
+                          markers=np.zeros((2, 1, 3)), joints=np.zeros((2, 1)), commands=np.zeros((2, 1)))
+    live = np.roll(texture, (1, 2), axis=(0, 1))  # the robot just short of frame 1: half a model pixel from frame 0
+    _, from_blank = locate(replace(reference, gray=reference.gray[[1, 1]]), 1, live, views)
+    assert not from_blank.any()  # with nothing to fall back on, every point is lost
+    positions, visible = locate(reference, 1, live, views)
+    assert visible.all()
+    np.testing.assert_allclose(positions - tracks[:, 0], np.tile([[0.5, 0.25]], (len(tracks), 1)), atol=0.05)
 
 
 # --- the closed loop with a tiny trained finger run ---------------------------------------------
