@@ -53,6 +53,7 @@ FINGERTIP_PREFIX = "fingertip"  # markers (sites njf_marker_fingertip_*) that th
 # the occluded scenes' posts hide 55-60% of poppy's points for good, and at 0.5 neither controller
 # could ever advance; a quarter (50 of 200 points) still judges the pose on many points.
 MIN_VISIBLE = 0.25
+RETRY_BELOW = 0.1  # under this share of the points found from reference frame k, look again from k - 1 (locate)
 
 
 # --- tasks -----------------------------------------------------------------------------------
@@ -420,17 +421,19 @@ def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb
     """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
     from reference frame k and checked by tracking back.
 
-    When fewer than ``MIN_VISIBLE`` of them pass, the lost ones are looked for again from frame
+    When fewer than ``RETRY_BELOW`` of them pass, the lost ones are looked for again from frame
     k - 1: just after the loop advances, the robot still stands near the previous frame's pose, and
     where that is far from frame k's (the finger's poses are), nearly every point can fail the check
     from frame k at once. The loop would then see nothing and send nothing, for good. Both frames'
-    positions of a point are those of one chained track. Not for every lost point: on poppy's square
-    that made both controllers stall earlier (docs/control-history.md, thirtieth session)."""
+    positions of a point are those of one chained track. Not for every lost point, nor below a
+    quarter: on poppy's square the first made both controllers stall earlier, the second made the
+    loop behind the posts and before another table colour worse (docs/control-history.md,
+    thirtieth session)."""
     live_gray = np.ascontiguousarray(live_gray)
     everyone = np.arange(len(reference.tracks))
     positions, ok = _track_from(reference, k, live_gray, views, everyone, fb_px)
     lost = np.flatnonzero(~ok)
-    if k > 0 and ok.mean() < MIN_VISIBLE:
+    if k > 0 and ok.mean() < RETRY_BELOW:
         again, found = _track_from(reference, k - 1, live_gray, views, lost, fb_px)
         positions[lost[found]], ok[lost[found]] = again[found], True
     return views.to_model(positions), ok
