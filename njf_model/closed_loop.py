@@ -391,8 +391,7 @@ def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Ref
                        np.repeat(truth.body_points[:1, on], frames, axis=0), truth.poses, truth.scale)
     camera = world.camera.scaled(*views.model_size)
     tracks = np.stack([first.project(k, truth.poses[k], camera) for k in range(frames)], axis=1)
-    return replace(reference, tracks=tracks, truth=first, on_robot=None,
-                   world_points=None if reference.world_points is None else reference.world_points[on])
+    return replace(reference.subset(on), tracks=tracks, truth=first, on_robot=None)
 
 
 # Pyramidal Lucas-Kanade on the reference points only: a window per point instead of two dense
@@ -511,8 +510,10 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
         points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views)
-        if tracking != "oracle" and reference.on_robot is not None:
-            visible = visible & reference.on_robot[:, k]
+        # the points that could be seen: those the field shows on the robot in this reference frame
+        on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
+        if on_robot is not None:
+            visible = visible & on_robot
         t_track = time.perf_counter() - start
         targets = reference.tracks[:, k]
         if corruption is not None:
@@ -526,8 +527,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
                             | _against_truth(reference, k, truth, points, visible))
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
-        expected = reference.on_robot[:, k].sum() if tracking != "oracle" and reference.on_robot is not None \
-            else len(visible)  # the points that could be seen: those on the robot in this reference frame
+        expected = on_robot.sum() if on_robot is not None else len(visible)
         done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.sum() >= MIN_VISIBLE * expected
         if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
             done = False  # this frame has advanced its share: a command towards the new target first
