@@ -96,7 +96,14 @@ class ImageEncoder(nn.Module):
         for stage in self.stages:
             x = stage(x)
             levels.append(x)
+        # The 1x1 mix is linear in each pixel and bilinear upsampling is linear in each channel, so
+        # the two commute: mixing each level at its own resolution and upsampling the mixed
+        # features is the mix of the upsampled levels, without upsampling and concatenating all
+        # their channels at half resolution (there, the mix's backward alone took a tenth of a
+        # training step).
         size = levels[0].shape[-2:]
-        upsampled = [levels[0]] + [F.interpolate(level, size=size, mode="bilinear", align_corners=False)
-                                   for level in levels[1:]]
-        return self.refine(self.mix(torch.cat(upsampled, dim=1)))
+        weights = self.mix.weight.split([level.shape[1] for level in levels], dim=1)
+        mixed = F.conv2d(levels[0], weights[0], self.mix.bias)
+        for level, weight in zip(levels[1:], weights[1:]):
+            mixed = mixed + F.interpolate(F.conv2d(level, weight), size=size, mode="bilinear", align_corners=False)
+        return self.refine(mixed)

@@ -315,6 +315,29 @@ def test_refine_blocks_start_as_the_plain_encoder_and_then_read_each_feature_wit
         assert bool((before[0, :, 16, 16] != after[0, :, 16, 16]).any()) == reaches
 
 
+def test_the_encoder_mixes_each_level_at_its_own_resolution_as_the_mix_of_the_upsampled_levels() -> None:
+    """The encoder applies its 1x1 mix to each stage's features before upsampling them (faster); a run
+    trained when the mix came after upsampling and concatenating must give the same features."""
+    torch.manual_seed(0)
+    encoder = ImageEncoder(16, (8, 16, 24)).eval()
+    for parameter in encoder.parameters():  # away from the initialisation, so every term counts
+        torch.nn.init.normal_(parameter, std=0.2)
+    image = torch.randint(0, 256, (2, 48, 64, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        x = (image.permute(0, 3, 1, 2).float() / 255.0 - 0.5) / 0.25
+        levels = []
+        for stage in encoder.stages:
+            x = stage(x)
+            levels.append(x)
+        upsampled = [levels[0]] + [torch.nn.functional.interpolate(level, size=(24, 32), mode="bilinear",
+                                                                   align_corners=False) for level in levels[1:]]
+        mixed_after_upsampling = encoder.mix(torch.cat(upsampled, dim=1))
+        features = encoder(image)
+    assert features.shape == (2, 16, 24, 32)
+    assert torch.allclose(features, mixed_after_upsampling, atol=1e-5)
+    assert mixed_after_upsampling.abs().max() > 1  # the comparison is not between near-zero maps
+
+
 def test_refine_blocks_must_be_a_whole_number(shards: Path, tmp_path: Path, capsys) -> None:
     assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set",
                "model.encoder_refine_blocks=-1", "--quiet") == 1
