@@ -1,9 +1,12 @@
 """Training throughput and memory at the defaults: rays per second and peak RSS.
 
-    python benchmarks/bench_train.py DATASET [--steps 30] [--threads 2] [--set KEY=VALUE ...]
+    python benchmarks/bench_train.py DATASET [--steps 30] [--warmup 3] [--threads 2] [--set KEY=VALUE ...]
 
 DATASET must have shards (njf shard). Trains a throwaway run for --steps steps (the first
-three are warm-up and not timed) and prints JSON with the machine named.
+--warmup are not timed) and prints JSON with the machine named. The loader decodes every
+sample's PNGs in the first epoch and keeps them in memory after (loader_cache_mb), so a long
+run's steps are faster than the first epoch's: warm up past one epoch (batch_size samples a
+step) to time those.
 """
 
 from __future__ import annotations
@@ -47,19 +50,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset")
     parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--warmup", type=int, default=3, help="steps not timed")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
+    if not 0 < args.warmup < args.steps:
+        raise SystemExit(f"--warmup {args.warmup} must be at least 1 and under --steps {args.steps}")
     config = load_config(None, [f"steps={args.steps}", "log_every=1", f"checkpoint_every={10 ** 9}",
                                 f"threads={args.threads}", *args.overrides])
     timer = Timer()
     with tempfile.TemporaryDirectory() as tmp:
         train(args.dataset, Path(tmp) / "run", config, allow_stale=True, progress=timer)
-    (first_step, first), (last_step, last) = timer.times[2], timer.times[-1]
+    (first_step, first), (last_step, last) = timer.times[args.warmup - 1], timer.times[-1]
     rays = config.batch_size * config.rays_per_image * (last_step - first_step)
     box_ray_fraction = sum(timer.box_ray_fractions) / len(timer.box_ray_fractions)
     print(json.dumps({
-        "benchmark": "train_throughput", "machine": machine(), "threads": args.threads,
+        "benchmark": "train_throughput", "machine": machine(), "threads": args.threads, "warmup_steps": args.warmup,
         "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
         "rays_per_step": config.batch_size * config.rays_per_image,
         "samples_per_ray": config.coarse_samples + config.fine_samples,
