@@ -357,7 +357,8 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
 def keep_robot_points(reference: Reference, model, K, world_from_camera, count: int,
                       min_opacity: float = 0.5) -> Reference:
     """The ``count`` reference points that lie on the robot in the most reference frames, by the
-    run's own field, with ``on_robot`` (N, K) recording in which frames they do.
+    run's own field, with ``on_robot`` (N, K) recording in which frames they do and
+    ``world_points`` (N, K, 3) the field's surface point along each point's ray (3D targets).
 
     The reference's points are those its dense tracks move, and the flow drags some background
     pixels beside the arm along with it: on poppy's square about half of them lie on the table in
@@ -365,18 +366,21 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
     frame, so it reads as arrived whatever the robot does, and the loop advances too early. The
     field, encoding each reference frame once, says where the robot is along each point's ray."""
     on_robot = np.zeros(reference.tracks.shape[:2], bool)
+    surfaces = np.zeros(reference.tracks.shape[:2] + (3,))
     for k, image in enumerate(reference.images):
         encoding = model.encode(image, K, world_from_camera)
-        *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera, reference.tracks[:, k],
-                                        model.near, model.far, coarse=model.coarse, fine=model.fine, box=model.box)
+        surface, *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
+                                                 reference.tracks[:, k], model.near, model.far,
+                                                 coarse=model.coarse, fine=model.fine, box=model.box)
         on_robot[:, k] = opacity.numpy() >= min_opacity
+        surfaces[:, k] = surface.numpy()
     frames_on = on_robot.sum(axis=1)
     if not frames_on.any():
         raise NjfError("the run's field renders the robot at none of the reference points: "
                        "is the run trained on this robot and camera?")
     rows = np.argsort(-frames_on, kind="stable")[:count]
     rows = np.sort(rows[frames_on[rows] > 0])
-    return replace(reference.subset(rows), on_robot=on_robot[rows])
+    return replace(reference.subset(rows), on_robot=on_robot[rows], world_points=surfaces[rows])
 
 
 def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Reference:
@@ -589,7 +593,8 @@ def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:
 
 
 def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
-    """3D targets: the reference points lifted to the world with the model's depth of each reference frame."""
+    """3D targets: the reference points lifted to the world with the model's depth of each reference frame
+    (:func:`keep_robot_points` lifts the points it keeps as it chooses them)."""
     points = np.zeros(reference.tracks.shape[:2] + (3,))
     for k, image in enumerate(reference.images):
         encoding = model.encode(image, K, world_from_camera)

@@ -272,7 +272,7 @@ def test_broyden_learns_a_linear_plant() -> None:
 
 def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
     from njf_data.errors import NjfError
-    from njf_model.closed_loop import Reference, keep_robot_points
+    from njf_model.closed_loop import Reference, keep_robot_points, lift_reference
 
     def half_wall(points: torch.Tensor) -> FieldOutputs:  # the wall of wall_query, only where x < 0
         out = wall_query(points)
@@ -289,6 +289,14 @@ def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
     kept = keep_robot_points(reference, model_of(half_wall), K, POSE, count=2)
     np.testing.assert_array_equal(kept.tracks, tracks[[0, 2]])  # the two on the robot in the most frames
     np.testing.assert_array_equal(kept.on_robot, [[True, True, True], [True, True, False]])
+    # each kept point's surface in each frame, for 3D targets: on the wall (z = 1 m) where it shows the robot
+    assert kept.world_points.shape == (2, 3, 3)
+    np.testing.assert_allclose(kept.world_points[kept.on_robot][:, 2], 1.0, atol=0.02)
+    rays = np.linalg.inv(K.numpy()) @ np.append(on, 1.0)
+    np.testing.assert_allclose(kept.world_points[0, 0], rays / rays[2], atol=0.02)
+    lifted = replace(kept, world_points=None)  # what lift_reference, which 3D targets no longer need, gives
+    lift_reference(lifted, model_of(half_wall), K, POSE)
+    np.testing.assert_allclose(lifted.world_points, kept.world_points)
     kept = keep_robot_points(reference, model_of(half_wall), K, POSE, count=4)
     assert len(kept.tracks) == 3  # a point the field never shows on the robot is dropped whatever the count
     with pytest.raises(NjfError, match="none of the reference points"):
