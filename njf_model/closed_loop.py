@@ -72,6 +72,10 @@ class Task:
     # tracker that reports part of the way still to go reads a dense reference's next steps as reached
     # too, and the loop runs many steps ahead of the robot without sending a command.
     max_advance: int = 0
+    # After this many commands towards one reference step without getting under advance_px, the loop
+    # moves on to the next anyway (0: never). A tracker that has lost part of the robot can read
+    # above the threshold for good, and the loop then spends its step budget holding one target.
+    advance_after: int = 0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -85,8 +89,11 @@ class Task:
         for _ in range(max(0, int(data.get("interpolate", 0)))):  # halve every interval, this many times
             middles = (commands[:-1] + commands[1:]) / 2
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
-        keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance", "points",
-                "track_scale", "description"}
+        keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
+                "advance_after", "points", "track_scale", "description"}
+        if not isinstance(data.get("advance_after", 0), int) or data.get("advance_after", 0) < 0:
+            raise NjfError(f"task {data.get('name')}: advance_after={data['advance_after']!r} must be a whole "
+                           "number of commands, 0 (never move on unreached) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -459,6 +466,7 @@ class LoopResult:
     final_command: np.ndarray | None = None  # (n,) normalised
     snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
     corrected_steps: int = 0  # NJF steps whose solve used the online-corrected Jacobians
+    skipped_reference_steps: int = 0  # moved on from after the task's advance_after commands, not reached
 
 
 TRACKERS = ("lk", "oracle")
@@ -507,6 +515,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     result, k, times = LoopResult(controller), 0, {"track": [], "encode": [], "render": [], "solve": [], "total": []}
     snap_at = set(np.linspace(0, task.max_steps, snapshots).astype(int).tolist())
     advanced = 0  # reference steps advanced on the current frame
+    held = 0  # commands sent towards the current reference step
     while True:
         step, rgb = result.steps, world.frame()
         # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
@@ -535,6 +544,11 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.sum() >= MIN_VISIBLE * expected
         if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
             done = False  # this frame has advanced its share: a command towards the new target first
+        if not done and k < K_ref - 1 and task.advance_after and held >= task.advance_after:
+            result.skipped_reference_steps += 1  # held long enough: on to the next target, not reached
+            result.trace[-1]["skipped"] = True
+            k, advanced, held = k + 1, advanced + 1, 0
+            continue
         last = (done and k == K_ref - 1) or step == task.max_steps
         if last and result.snapshots[-1][0] != step:
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
@@ -543,7 +557,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             if k == K_ref - 1:
                 result.reached, result.stop_reason = True, "reached"
                 break
-            k, advanced = k + 1, advanced + 1
+            k, advanced, held = k + 1, advanced + 1, 0
             continue  # the next target from the same frame: no command was sent, no step spent
         if step == task.max_steps:
             break
@@ -565,7 +579,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         times["track"].append(t_track)
         u = np.clip(u + du, -1.0, 1.0)
         world.send(u)
-        result.steps, advanced = result.steps + 1, 0
+        result.steps, advanced, held = result.steps + 1, 0, held + 1
     result.reference_steps_done = len(result.per_step_marker_error_mm)
     result.final_markers = world.markers.positions(world.robot)
     result.final_joints = world.robot.joint_positions()

@@ -48,7 +48,7 @@ def _summary(result, reference, world) -> dict:
             if result.per_step_marker_error_mm else None,
             "steps": result.steps, "reached": result.reached, "stop_reason": result.stop_reason,
             "reference_steps_done": result.reference_steps_done, "reference_steps": len(reference.commands),
-            "corrected_steps": result.corrected_steps,
+            "corrected_steps": result.corrected_steps, "skipped_reference_steps": result.skipped_reference_steps,
             "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
             "distance_to_goal": [{k: t[k] for k in ("step", "reference_step", "rms_px", "marker_error_mm",
                                                     "goal_error_mm", "tracking_error_px", "true_rms_px") if k in t}
@@ -95,7 +95,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "params": params.to_json(),
                 **({"oracle_error": oracle_error.to_json()} if oracle_error is not None else {}),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
-                "max_advance": task.max_advance,
+                "max_advance": task.max_advance, "advance_after": task.advance_after,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
     pictures = {}

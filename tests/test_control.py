@@ -378,6 +378,29 @@ def test_max_advance_limits_the_reference_steps_advanced_on_one_frame(finger_run
     assert ahead[1] == 1
 
 
+def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, tmp_path: Path) -> None:
+    from njf_data.errors import NjfError
+    from njf_model.closed_loop import Task
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    # No error is under 0 px, so no reference step is ever reached: without advance_after the loop holds
+    # the first; with 2 it sends two commands towards each of the five steps' first four, then holds the last.
+    for after, skipped, last_step in ((0, 0, 0), (2, 4, 4)):
+        task = str(write_task(tmp_path, name=f"hold{after}", advance_px=0.0, final_px=0.0, max_steps=10,
+                              advance_after=after))
+        document, _ = control(run, task, dataset=dataset, tracking="oracle", controllers=("njf",))
+        clean = document["scenarios"]["clean"]
+        assert document["advance_after"] == after and clean["skipped_reference_steps"] == skipped
+        trace = clean["distance_to_goal"]
+        assert trace[-1]["reference_step"] == last_step and clean["reference_steps_done"] == 0
+        # step 1 is judged on three frames: two that send a command, and the one the loop moves on from
+        assert [t["reference_step"] for t in trace].count(1) == (3 if after else 0)
+        assert clean["stop_reason"] == "step_limit" and not clean["reached"]
+    with pytest.raises(NjfError, match="advance_after=-1 must be a whole number"):
+        Task.from_json(json.loads(write_task(tmp_path, advance_after=-1).read_text()))
+
+
 def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path) -> None:
     from njf_model.control_eval import control
 
