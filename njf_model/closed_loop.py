@@ -91,8 +91,9 @@ class Task:
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
                 "advance_after", "points", "track_scale", "description"}
-        if not isinstance(data.get("advance_after", 0), int) or data.get("advance_after", 0) < 0:
-            raise NjfError(f"task {data.get('name')}: advance_after={data['advance_after']!r} must be a whole "
+        advance_after = data.get("advance_after", 0)
+        if not isinstance(advance_after, int) or advance_after < 0:
+            raise NjfError(f"task {data.get('name')}: advance_after={advance_after!r} must be a whole "
                            "number of commands, 0 (never move on unreached) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
@@ -361,6 +362,20 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
                      truth=point_truth)
 
 
+def _render_reference_points(reference: Reference, model, K, world_from_camera) -> tuple[np.ndarray, np.ndarray]:
+    """Each reference frame encoded once and every point's ray rendered: (surface points (N, K, 3)
+    world, opacities (N, K))."""
+    surfaces = np.zeros(reference.tracks.shape[:2] + (3,))
+    opacities = np.zeros(reference.tracks.shape[:2])
+    for k, image in enumerate(reference.images):
+        encoding = model.encode(image, K, world_from_camera)
+        surface, *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
+                                                 reference.tracks[:, k], model.near, model.far,
+                                                 coarse=model.coarse, fine=model.fine, box=model.box)
+        surfaces[:, k], opacities[:, k] = surface.numpy(), opacity.numpy()
+    return surfaces, opacities
+
+
 def keep_robot_points(reference: Reference, model, K, world_from_camera, count: int,
                       min_opacity: float = 0.5) -> Reference:
     """The ``count`` reference points that lie on the robot in the most reference frames, by the
@@ -372,15 +387,8 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
     any one frame. Matched from the reference frame such a point stays where it is in the live
     frame, so it reads as arrived whatever the robot does, and the loop advances too early. The
     field, encoding each reference frame once, says where the robot is along each point's ray."""
-    on_robot = np.zeros(reference.tracks.shape[:2], bool)
-    surfaces = np.zeros(reference.tracks.shape[:2] + (3,))
-    for k, image in enumerate(reference.images):
-        encoding = model.encode(image, K, world_from_camera)
-        surface, *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
-                                                 reference.tracks[:, k], model.near, model.far,
-                                                 coarse=model.coarse, fine=model.fine, box=model.box)
-        on_robot[:, k] = opacity.numpy() >= min_opacity
-        surfaces[:, k] = surface.numpy()
+    surfaces, opacities = _render_reference_points(reference, model, K, world_from_camera)
+    on_robot = opacities >= min_opacity
     frames_on = on_robot.sum(axis=1)
     if not frames_on.any():
         raise NjfError("the run's field renders the robot at none of the reference points: "
@@ -546,7 +554,6 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             done = False  # this frame has advanced its share: a command towards the new target first
         if not done and k < K_ref - 1 and task.advance_after and held >= task.advance_after:
             result.skipped_reference_steps += 1  # held long enough: on to the next target, not reached
-            result.trace[-1]["skipped"] = True
             k, advanced, held = k + 1, advanced + 1, 0
             continue
         last = (done and k == K_ref - 1) or step == task.max_steps
@@ -609,14 +616,7 @@ def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:
 def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
     """3D targets: the reference points lifted to the world with the model's depth of each reference frame
     (:func:`keep_robot_points` lifts the points it keeps as it chooses them)."""
-    points = np.zeros(reference.tracks.shape[:2] + (3,))
-    for k, image in enumerate(reference.images):
-        encoding = model.encode(image, K, world_from_camera)
-        surface, *_ = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
-                                        reference.tracks[:, k], model.near, model.far,
-                                        coarse=model.coarse, fine=model.fine, box=model.box)
-        points[:, k] = surface.numpy()
-    reference.world_points = points
+    reference.world_points, _ = _render_reference_points(reference, model, K, world_from_camera)
 
 
 def model_camera(world: SimWorld, model, dataset_root: Path | None):
