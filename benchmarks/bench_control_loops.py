@@ -2,12 +2,14 @@
 on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
-        [--scenario clean] [--track-scale S] [--max-advance N] [--set NAME=VALUE] [--no-baseline]
+        [--scenario clean] [--track-scale S] [--max-advance N] [--targets 2d|3d] [--set NAME=VALUE]
+        [--no-baseline]
 
 One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame, as
 `njf eval-control` runs it); ``--track-scale`` overrides the task's tracking resolution (its
 ``track_scale``, else 2.5 times the run's), ``--max-advance`` the task's ``max_advance`` (the most
-reference steps advanced on one frame), ``--set NAME=VALUE`` changes a ControlParams field as in
+reference steps advanced on one frame), ``--targets`` the task's targets (image points or the
+reference points lifted to the world), ``--set NAME=VALUE`` changes a ControlParams field as in
 benchmarks/bench_tracker_tolerance.py. The loops' spread is large (10-20 mm on poppy), so compare
 means over the same seeds. Prints one JSON object naming the machine; evaluation only.
 """
@@ -36,6 +38,7 @@ def main() -> None:
     parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
     parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
     parser.add_argument("--max-advance", type=int, help="most reference steps advanced per frame [default: the task's]")
+    parser.add_argument("--targets", choices=("2d", "3d"), help="image or world targets [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
     args = parser.parse_args()
@@ -46,14 +49,14 @@ def main() -> None:
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="lk",
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
-                              max_advance=args.max_advance)
+                              max_advance=args.max_advance, targets=args.targets)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
             print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
-              "seeds": seeds, "track_scale": args.track_scale, "max_advance": document["max_advance"],
-              "track_resolution": document["track_resolution"],
+              "seeds": seeds, "targets": document["targets"], "track_scale": args.track_scale,
+              "max_advance": document["max_advance"], "track_resolution": document["track_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
     if "broyden" in controllers:
