@@ -92,7 +92,8 @@ class Task:
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
                 "advance_after", "points", "track_scale", "description"}
         advance_after = data.get("advance_after", 0)
-        if not isinstance(advance_after, int) or advance_after < 0:
+        # bool is an int in Python, but `true` here is a mistake, not one command
+        if not isinstance(advance_after, int) or isinstance(advance_after, bool) or advance_after < 0:
             raise NjfError(f"task {data.get('name')}: advance_after={advance_after!r} must be a whole "
                            "number of commands, 0 (never move on unreached) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
