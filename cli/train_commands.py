@@ -50,6 +50,9 @@ class TrainProgress:
 @dataset_argument
 @click.option("--out", "run", type=click.Path(path_type=Path, file_okay=False), required=True,
               help="Run folder: config, checkpoints, metrics.")
+@click.option("--also", "also", multiple=True, type=click.Path(path_type=Path, file_okay=False), metavar="DATASET",
+              help="Train on this dataset's shards too, pooled with DATASET's: another capture of the same robot "
+                   "and rig, sharded alike (repeatable).")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="A TOML or JSON file of settings (see njf_model/config.py).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -62,10 +65,11 @@ class TrainProgress:
 @click.option("--quiet", is_flag=True, help="No progress output.")
 @json_option
 @click.pass_obj
-def train(app: AppContext, dataset: Path, run: Path, config_file: Path | None, overrides: tuple[str, ...],
+def train(app: AppContext, dataset: Path, run: Path, also: tuple[Path, ...], config_file: Path | None,
+          overrides: tuple[str, ...],
           steps: int | None, seed: int | None, resume: bool, until: int | None, allow_stale: bool, quiet: bool,
           as_json: bool) -> None:
-    """Train a Neural Jacobian Field on DATASET's shards into the run folder --out."""
+    """Train a Neural Jacobian Field on DATASET's shards (and any --also datasets') into the run folder --out."""
     from njf_model.config import load_config
     from njf_model.train import train as run_training
 
@@ -75,7 +79,7 @@ def train(app: AppContext, dataset: Path, run: Path, config_file: Path | None, o
     settings = list(overrides) + ([f"steps={steps}"] if steps else []) + ([f"seed={seed}"] if seed is not None else [])
     config = load_config(config_file, settings)
     summary = run_training(dataset, run, config, resume=resume, until=until, allow_stale=allow_stale,
-                           progress=TrainProgress(quiet or as_json))
+                           progress=TrainProgress(quiet or as_json), also=also)
     if as_json:
         print_json(summary)
     else:

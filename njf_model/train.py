@@ -11,6 +11,10 @@ Checkpoints are written atomically and hold the model, optimiser, scheduler, eve
 generator and the loader's position, so ``--resume`` continues exactly where the run
 stopped. Under ``torchrun`` (gloo on CPU) each rank reads its own shards and DDP averages
 the gradients; rank 0 writes the run folder.
+
+More captures of the same robot and rig train one field together (``also``, the CLI's
+``--also``): their shards are pooled into one stream, and near/far and the robot box come from
+all of them. The first dataset is the run's own (evaluation and control default to it).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import math
 import os
 import random
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
@@ -32,6 +37,7 @@ from njf_data.dataset import SHARDS_DIR, Dataset
 from njf_data.errors import NjfError
 from njf_data.jsonio import write_json_atomic
 from njf_data.shards import ShardDataset, ShardIndex
+from njf_data.shards.stats import pool as pool_stats
 from njf_data.stages import dataset_status
 from njf_model.batch import StepBatch, collate, make_batch
 from njf_model.bounds import robot_box_from_shards
@@ -68,8 +74,8 @@ class TrainingStep(nn.Module):
 class SampleStream:
     """Endless, resumable stream of training samples: epoch by epoch, reshuffled each epoch."""
 
-    def __init__(self, folder: Path, config: TrainConfig, epoch: int = 0, position: int = 0):
-        self.dataset = ShardDataset(folder, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed,
+    def __init__(self, folders: list[Path], config: TrainConfig, epoch: int = 0, position: int = 0):
+        self.dataset = ShardDataset(folders, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed,
                                     cache_mb=config.loader_cache_mb)
         self.epoch, self.position = epoch, position
         self._iterator = self._start()
@@ -130,6 +136,34 @@ def _check_shards_fresh(dataset: Dataset, allow_stale: bool) -> None:
                        f" rerun `njf shard {dataset.root}`, or pass --allow-stale to train on them anyway")
 
 
+# What must agree for several shard sets to train one field: the robot's commands and their
+# normalisation, the image sizes, and where flow, masks and cameras came from (so estimates are
+# never pooled with ground truth).
+SHARD_SETS_MUST_AGREE = ("command_names", "command_normalisation", "resolution", "input_resolution", "sources")
+
+
+def _shard_sets(roots: Sequence[Path | str], allow_stale: bool) -> tuple[list[Dataset], list[ShardIndex]]:
+    """The datasets to train on and their shard indexes: each fresh, none given twice, all alike."""
+    datasets = [Dataset.open(root) for root in roots]
+    resolved = [d.root.resolve() for d in datasets]
+    for n, root in enumerate(resolved):
+        if root in resolved[:n]:
+            raise NjfError(f"{datasets[n].root} is given twice; give each dataset once")
+    indexes = []
+    for dataset in datasets:
+        _check_shards_fresh(dataset, allow_stale)
+        indexes.append(ShardIndex.open(dataset.path(SHARDS_DIR)))
+    first = indexes[0].index
+    for dataset, index in zip(datasets[1:], indexes[1:]):
+        differ = [key for key in SHARD_SETS_MUST_AGREE if index.index.get(key) != first.get(key)]
+        if len(index.index["camera_ids"]) != len(first["camera_ids"]):
+            differ.append("number of cameras")
+        if differ:
+            raise NjfError(f"the shards of {dataset.root} differ from those of {datasets[0].root} in "
+                           f"{', '.join(differ)}; only captures of one robot and rig, sharded alike, train together")
+    return datasets, indexes
+
+
 def _learning_rate_factor(config: TrainConfig):
     def factor(step: int) -> float:
         progress = min(step / max(config.steps, 1), 1.0)
@@ -184,14 +218,18 @@ def latest_checkpoint(run: Path) -> Path | None:
 
 
 def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, resume: bool = False,
-          until: int | None = None, allow_stale: bool = False, progress=None) -> dict:
-    """Train (or resume) the run in ``run`` on the dataset's shards; return a summary."""
-    dataset = Dataset.open(dataset_root)
+          until: int | None = None, allow_stale: bool = False, progress=None,
+          also: Sequence[Path | str] = ()) -> dict:
+    """Train (or resume) the run in ``run`` on the dataset's shards, and those of the ``also``
+    datasets (more captures of the same robot and rig) pooled with them; return a summary."""
+    datasets, indexes = _shard_sets([dataset_root, *also], allow_stale)
+    dataset, also_roots = datasets[0], [str(d.root.resolve()) for d in datasets[1:]]
     run = Path(run)
     rank, world = _distributed()
-    _check_shards_fresh(dataset, allow_stale)
-    folder = dataset.path(SHARDS_DIR)
-    index = ShardIndex.open(folder).index
+    folders = [index.folder for index in indexes]
+    index = indexes[0].index
+    if len(indexes) > 1:  # near/far come from the robot's depths over every set
+        index = {**index, "stats": pool_stats([i.index["stats"] for i in indexes])}
     n_commands = len(index["command_names"])
     checkpoint = None
     if resume:
@@ -204,13 +242,17 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         if checkpoint["n_commands"] != n_commands:
             raise NjfError(f"{run} was trained with {checkpoint['n_commands']} command channels, the shards of "
                            f"{dataset.root} have {n_commands}; resume on the dataset it was trained on")
+        trained_also = checkpoint.get("also_datasets", [])
+        if trained_also != also_roots:  # the loader replays its position over the same pooled shards
+            raise NjfError(f"{run} was trained with --also {' '.join(trained_also) or '(none)'}, not "
+                           f"{' '.join(also_roots) or '(none)'}; resume it with the datasets it started with")
     elif latest_checkpoint(run) is not None:
         raise NjfError(f"{run} already holds a run; pass --resume to continue it, or choose a new --out")
     if config.threads:
         torch.set_num_threads(config.threads)
 
     near, far, typical_depth, scale = scene_bounds(index, config)
-    box = robot_box_from_shards(ShardIndex.open(folder), margin_m=config.robot_box_margin_m) if config.robot_box else None
+    box = robot_box_from_shards(indexes, margin_m=config.robot_box_margin_m) if config.robot_box else None
     box_tensors = None if box is None else (torch.tensor(box[0]), torch.tensor(box[1]))
     world_coordinates = {} if box is None else {"world_centre_m": tuple((np.add(box[0], box[1]) / 2).tolist()),
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
@@ -249,7 +291,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     optimizer, scheduler, jacobian_phase = _make_optimizer(field, config, start)
     if checkpoint is not None and checkpoint["jacobian_phase"] == jacobian_phase:
         optimizer.load_state_dict(checkpoint["optimizer"])
-    stream = SampleStream(folder, config, epoch, position)
+    stream = SampleStream(folders, config, epoch, position)
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "config.json", to_json(config))
@@ -259,6 +301,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
             "near_m": near, "far_m": far, "robot_box": None if box is None else {"low": box[0], "high": box[1]},
             "inference_coarse_samples": config.inference_coarse_samples,
             "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root.resolve()),
+            "also_datasets": also_roots,
             "shard_inputs": index["inputs"],
             "input_resolution": index.get("input_resolution") if config.model.input_crop else None,
             "sources": index["sources"]})
@@ -310,7 +353,8 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                                    "jacobian_phase": jacobian_phase, "generators": generators,
                                    "torch_rng": torch.get_rng_state(), "epoch": stream.epoch,
                                    "position": stream.position, "config": to_json(config),
-                                   "field_config": asdict(field_config), "n_commands": n_commands})
+                                   "field_config": asdict(field_config), "n_commands": n_commands,
+                                   "also_datasets": also_roots})
         elif world > 1 and (done % config.checkpoint_every == 0 or done == end):
             torch.distributed.all_gather_object([None] * world, generator.get_state())
     if progress is not None:

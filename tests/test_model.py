@@ -404,6 +404,41 @@ def test_nan_loss_stops_with_a_clear_message(shards: Path, tmp_path: Path, capsy
     assert not (tmp_path / "nan" / "checkpoints").exists()
 
 
+def test_another_capture_trains_with_the_first_and_resuming_needs_it_again(shards: Path, trained: Path,
+                                                                            tmp_path: Path, capsys) -> None:
+    import shutil
+
+    second = tmp_path / "second"
+    shutil.copytree(shards, second)
+    run = tmp_path / "pooled"
+    assert njf("train", shards, "--also", second, "--out", run, "--steps", "10", *TINY, "--until", "5", "--quiet") == 0
+    meta = json.loads((run / "model.json").read_text())
+    assert meta["also_datasets"] == [str(second.resolve())]
+    # A copy's robot depths are the first set's again, so the pooled bounds are the single set's.
+    single = json.loads((trained / "model.json").read_text())
+    assert meta["near_m"] == pytest.approx(single["near_m"]) and meta["far_m"] == pytest.approx(single["far_m"])
+    capsys.readouterr()
+    assert njf("train", shards, "--out", run, "--resume", "--quiet") == 1
+    assert "was trained with --also" in capsys.readouterr().err
+    assert njf("train", shards, "--also", second, "--out", run, "--resume", "--quiet") == 0
+    assert json.loads((run / "checkpoints/latest.json").read_text())["step"] == 10
+
+
+def test_captures_sharded_differently_or_given_twice_do_not_train_together(shards: Path, tmp_path: Path,
+                                                                          capsys) -> None:
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(shards, other)
+    assert njf("shard", other, "--resolution", "16x12", "--test-fraction", "0.34", *ORACLE, "--quiet") == 0
+    capsys.readouterr()
+    assert njf("train", shards, "--also", other, "--out", tmp_path / "run", "--steps", "2", *TINY, "--quiet") == 1
+    assert "differ from those of" in capsys.readouterr().err
+    assert njf("train", shards, "--also", shards, "--out", tmp_path / "run", "--steps", "2", *TINY, "--quiet") == 1
+    assert "is given twice" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
 def test_stale_shards_are_refused_unless_allowed(tmp_path: Path, capsys) -> None:
     root = tmp_path / "ds"
     capture = ["capture", "sim", root, "--robot", "finger", "--cameras", "2", "--width", "32", "--height", "24",

@@ -15,6 +15,7 @@ from conftest import ORACLE_SOURCES, njf
 from njf_data.dataset import Dataset
 from njf_data.shards import ShardDataset, ShardError, ShardIndex, TrainingTuple
 from njf_data.shards import resample
+from njf_data.shards.stats import pool as pool_stats
 from njf_data.shards.tar import read_shard, write_shard
 
 ORACLE = ORACLE_SOURCES
@@ -128,6 +129,39 @@ def test_two_ranks_times_two_workers_see_every_sample_once(finger: Dataset, tmp_
         for batch in DataLoader(dataset, batch_size=None, num_workers=2):
             seen.append((batch["episode"], int(batch["step"])))
     assert Counter(seen) == Counter(everything) and len(seen) == len(everything)
+
+
+def test_several_shard_sets_stream_as_one(finger: Dataset, tmp_path: Path) -> None:
+    second = tmp_path / "second"
+    shutil.copytree(finger.path("shards"), second)
+    one = [(s.episode, s.step) for s in ShardDataset(finger.path("shards"), "train", as_tensors=False)]
+    pooled = ShardDataset([finger.path("shards"), second], "train", shuffle_buffer=3, seed=1, as_tensors=False)
+    assert len(pooled) == 2 * len(one)
+    assert Counter((s.episode, s.step) for s in pooled) == Counter(one + one)  # both sets' samples, once each
+    with pytest.raises(ShardError, match="have no test shards"):
+        ShardDataset([_train_only(finger, tmp_path / "a"), _train_only(finger, tmp_path / "b")], "test")
+
+
+def test_pooled_statistics_equal_those_of_the_sets_together() -> None:
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(1.0, 2.0, (50, 2)), rng.normal(-1.0, 0.5, (30, 2))
+
+    def finalized(values: np.ndarray) -> dict:
+        return {"f": {"count": len(values), "mean": values.mean(0).tolist(), "std": values.std(0).tolist(),
+                      "min": values.min(0).tolist(), "max": values.max(0).tolist()}}
+
+    pooled, both = pool_stats([finalized(a), finalized(b)])["f"], np.concatenate([a, b])
+    assert pooled["count"] == 80
+    for name in ("mean", "std", "min", "max"):
+        np.testing.assert_allclose(pooled[name], getattr(both, name)(0), err_msg=name)
+
+
+def _train_only(finger: Dataset, folder: Path) -> Path:
+    shutil.copytree(finger.path("shards"), folder)
+    index = json.loads((folder / "index.json").read_text())
+    index["shards"] = [s for s in index["shards"] if s["split"] == "train"]
+    (folder / "index.json").write_text(json.dumps(index))
+    return folder
 
 
 def _epochs(dataset: ShardDataset, epochs: int) -> list[list[TrainingTuple]]:

@@ -9,6 +9,9 @@ Use it without the rest of njf::
     for batch in DataLoader(train, batch_size=4, num_workers=2):
         print(batch["rgb"].shape)            # (4, C, H, W, 3) uint8
 
+``ShardDataset([folder_a, folder_b], ...)`` streams several shard sets of one robot and rig
+as one, their shards pooled and shuffled together.
+
 Tensors per sample (C cameras, H x W, n commands): ``rgb`` uint8 (C, H, W, 3); ``depth``
 float32 (C, H, W) metres, 0 = invalid; ``flow`` float32 (C, H, W, 2) pixels t -> t+1, NaN =
 unknown; ``mask`` bool (C, H, W); ``K`` float32 (C, 3, 3); ``world_from_camera`` float32
@@ -25,7 +28,7 @@ from memory in the same order (decoding the PNGs is most of a sample's reading t
 from __future__ import annotations
 
 import random
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,25 +101,30 @@ def _reader_slot(rank: int | None, world_size: int | None) -> tuple[int, int]:
 class ShardDataset(IterableDataset):
     """Streams one split of a shard set; call :meth:`set_epoch` between epochs to reshuffle."""
 
-    def __init__(self, folder: Path | str, split: str = "train", *, shuffle_buffer: int = 0, seed: int = 0,
-                 verify: bool = True, rank: int | None = None, world_size: int | None = None,
+    def __init__(self, folder: Path | str | Sequence[Path | str], split: str = "train", *, shuffle_buffer: int = 0,
+                 seed: int = 0, verify: bool = True, rank: int | None = None, world_size: int | None = None,
                  as_tensors: bool = True, cache_mb: float = 0):
-        self.index = ShardIndex.open(folder)
+        folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
+        # Several shard sets (captures of one robot and rig) stream as one: their shards are pooled,
+        # so an epoch shuffles across them. ``index`` is the first set's.
+        self.indexes = [ShardIndex.open(f) for f in folders]
+        self.index = self.indexes[0]
         self.cache_bytes = int(cache_mb * 2 ** 20)
         self._cache: dict[int, list[TrainingTuple]] = {}  # shard number -> this reader's samples of it
         self._cached_bytes = 0
         self.split, self.shuffle_buffer, self.seed, self.verify = split, shuffle_buffer, seed, verify
         self.rank, self.world_size, self.as_tensors = rank, world_size, as_tensors
         self.epoch = 0
-        self._shards = self.index.shards(split)
+        self._shards = [(index.folder, shard) for index in self.indexes for shard in index.shards(split)]
         if not self._shards:
-            raise ShardError(f"{self.index.folder / INDEX_NAME} has no {split} shards")
+            raise ShardError(f"{' and '.join(str(i.folder / INDEX_NAME) for i in self.indexes)} "
+                             f"{'have' if len(self.indexes) > 1 else 'has'} no {split} shards")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def __len__(self) -> int:
-        return sum(s["samples"] for s in self._shards)
+        return sum(shard["samples"] for _, shard in self._shards)
 
     def _my_samples(self) -> Iterator[TrainingTuple]:
         slot, readers = _reader_slot(self.rank, self.world_size)
@@ -126,14 +134,14 @@ class ShardDataset(IterableDataset):
         whole_shards = len(order) >= readers
         position = 0
         for n, shard_number in enumerate(order):
-            shard = self._shards[shard_number]
+            shard_folder, shard = self._shards[shard_number]
             if whole_shards and n % readers != slot:
                 continue
             if shard_number in self._cache:
                 yield from self._cache[shard_number]
                 position += shard["samples"]
                 continue
-            path = self.index.folder / shard["file"]
+            path = shard_folder / shard["file"]
             if self.verify:
                 verify_shard(path, shard["sha256"], shard["bytes"])
             kept, kept_bytes = [], 0
