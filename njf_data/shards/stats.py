@@ -78,18 +78,11 @@ def finalize(merged: dict) -> dict:
 
 
 def pool(finalized: list[dict]) -> dict:
-    """The statistics of several shard sets' finalized statistics together: counts add, means are
-    count-weighted, and the variance is the pooled second moment less the pooled mean squared."""
-    pooled = {}
-    for name in set.intersection(*(set(stats) for stats in finalized)):
-        entries = [stats[name] for stats in finalized]
-        counts = np.array([entry["count"] for entry in entries], dtype=float)[:, None]
-        means = np.array([entry["mean"] for entry in entries])
-        second = np.array([entry["std"] for entry in entries]) ** 2 + means ** 2
-        total = max(counts.sum(), 1.0)
-        mean = (counts * means).sum(0) / total
-        variance = np.maximum((counts * second).sum(0) / total - mean ** 2, 0.0)
-        pooled[name] = {"count": int(counts.sum()), "mean": mean.tolist(), "std": np.sqrt(variance).tolist(),
-                        "min": np.min([entry["min"] for entry in entries], axis=0).tolist(),
-                        "max": np.max([entry["max"] for entry in entries], axis=0).tolist()}
-    return pooled
+    """The statistics of several shard sets together, from each set's finalized statistics: each is
+    turned back into partial sums and merged. Only features every set has are kept."""
+    common = set.intersection(*(set(stats) for stats in finalized))
+    partials = [{name: {"count": entry["count"], "sum": (np.asarray(entry["mean"]) * entry["count"]).tolist(),
+                        "sum_sq": ((np.square(entry["std"]) + np.square(entry["mean"])) * entry["count"]).tolist(),
+                        "min": entry["min"], "max": entry["max"]}
+                 for name, entry in stats.items() if name in common} for stats in finalized]
+    return finalize(merge(partials))
