@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import SCENARIOS  # noqa: E402
+from njf_model.closed_loop import SCENARIOS, TARGET_KINDS  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
 
 
@@ -38,7 +38,7 @@ def main() -> None:
     parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
     parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
     parser.add_argument("--max-advance", type=int, help="most reference steps advanced per frame [default: the task's]")
-    parser.add_argument("--targets", choices=("2d", "3d"), help="image or world targets [default: the task's]")
+    parser.add_argument("--targets", choices=TARGET_KINDS, help="image or world targets [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
     args = parser.parse_args()

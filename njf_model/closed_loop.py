@@ -58,6 +58,9 @@ RETRY_BELOW = 0.1  # under this share of the points found from reference frame k
 
 # --- tasks -----------------------------------------------------------------------------------
 
+TARGET_KINDS = ("2d", "3d")  # image points, or the reference points lifted to the world
+
+
 @dataclass
 class Task:
     name: str
@@ -96,6 +99,9 @@ class Task:
         if not isinstance(advance_after, int) or isinstance(advance_after, bool) or advance_after < 0:
             raise NjfError(f"task {data.get('name')}: advance_after={advance_after!r} must be a whole "
                            "number of commands, 0 (never move on unreached) or more")
+        if data.get("targets", "2d") not in TARGET_KINDS:  # anything but "2d" would silently run as 3D
+            raise NjfError(f"task {data.get('name')}: targets={data['targets']!r} must be one of "
+                           f"{', '.join(TARGET_KINDS)} (image points or world points)")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 

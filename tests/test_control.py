@@ -401,6 +401,8 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
         Task.from_json(json.loads(write_task(tmp_path, advance_after=-1).read_text()))
     with pytest.raises(NjfError, match="advance_after=True must be a whole number"):
         Task.from_json(json.loads(write_task(tmp_path, advance_after=True).read_text()))
+    with pytest.raises(NjfError, match="targets='world' must be one of 2d, 3d"):
+        Task.from_json(json.loads(write_task(tmp_path, targets="world").read_text()))
 
 
 def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path) -> None:
