@@ -86,6 +86,13 @@ class Task:
     reference_robot_options: tuple = ()  # ... while the reference is filmed (the nominal robot by default)
     objects: tuple = ()            # static scene objects (dicts), in the reference and the loop
 
+    def __post_init__(self) -> None:
+        # here, not only in from_json: a task whose targets are replaced (control(..., targets=...)) is
+        # checked too, and anything but "2d" would otherwise silently run as 3D
+        if self.targets not in TARGET_KINDS:
+            raise NjfError(f"task {self.name}: targets={self.targets!r} must be one of "
+                           f"{', '.join(TARGET_KINDS)} (image points or world points)")
+
     @classmethod
     def from_json(cls, data: dict) -> Task:
         commands = np.asarray(data["commands"], dtype=np.float64)
@@ -99,9 +106,6 @@ class Task:
         if not isinstance(advance_after, int) or isinstance(advance_after, bool) or advance_after < 0:
             raise NjfError(f"task {data.get('name')}: advance_after={advance_after!r} must be a whole "
                            "number of commands, 0 (never move on unreached) or more")
-        if data.get("targets", "2d") not in TARGET_KINDS:  # anything but "2d" would silently run as 3D
-            raise NjfError(f"task {data.get('name')}: targets={data['targets']!r} must be one of "
-                           f"{', '.join(TARGET_KINDS)} (image points or world points)")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
