@@ -93,6 +93,10 @@ class ControlParams:
     correction: float = 0.2
     gate_correction: bool = True   # False: use the corrected Jacobians as soon as they are learnt
     correction_memory: float = 0.7  # decay per step of the two prediction errors the gate compares
+    # Huber scale (model px) of the solve: a point whose desired motion is longer than this counts with
+    # weight robust_px / |e|, so a few points the tracker has put far from where they are cannot pull the
+    # step towards them at the others' cost (0: plain least squares).
+    robust_px: float = 0.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -175,7 +179,15 @@ def solve_gradient(J: np.ndarray, error: np.ndarray, u: np.ndarray, params: Cont
 
 
 def solve(J, error, u, params: ControlParams = ControlParams(), weights=None) -> np.ndarray:
+    if params.robust_px > 0:
+        weights = huber_weights(error, params.robust_px) * (1.0 if weights is None else np.asarray(weights))
     return (solve_dls if params.method == "dls" else solve_gradient)(J, error, u, params, weights)
+
+
+def huber_weights(error: np.ndarray, scale: float) -> np.ndarray:
+    """Per-point weights (N,) of a Huber loss on the error's length: 1 within ``scale``, scale / |e| beyond."""
+    length = np.linalg.norm(np.asarray(error, np.float64), axis=-1)
+    return np.minimum(1.0, scale / np.maximum(length, 1e-12))
 
 
 # --- Jacobians of tracked pixels ----------------------------------------------------------------

@@ -15,7 +15,7 @@ from conftest import njf, tiny_finger_shards
 from njf_model import control
 from njf_model.broyden import BroydenController
 from njf_model.cameras import project
-from njf_model.control import (ControlParams, JacobianController, box_qp, projection_jacobians, solve,
+from njf_model.control import (ControlParams, JacobianController, box_qp, huber_weights, projection_jacobians, solve,
                                surface_jacobians)
 from njf_model.field import FieldOutputs
 
@@ -194,6 +194,20 @@ def test_bounds_hold_and_the_bounded_solution_is_optimal() -> None:
         other = rng.uniform(low, high)
         assert objective(du) <= objective(other) + 1e-9
     assert np.allclose(box_qp(np.eye(2), np.array([5.0, -0.2]), -np.ones(2), np.ones(2)), [1.0, -0.2])
+
+
+def test_with_a_huber_scale_a_few_wrong_points_no_longer_pull_the_step() -> None:
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(40, 2, 3))
+    true_du = np.array([0.02, -0.03, 0.01])
+    want = A @ true_du
+    want[:3] += 6.0  # three points the tracker put 8 px from where they are
+    loose = ControlParams(damping=0.0, max_step=0.5)
+    plain = solve(A, want, np.zeros(3), loose)
+    robust = solve(A, want, np.zeros(3), replace(loose, robust_px=0.5))
+    assert np.linalg.norm(plain - true_du) > 0.05  # least squares follows the wrong points
+    assert np.linalg.norm(robust - true_du) < 0.25 * np.linalg.norm(plain - true_du)
+    np.testing.assert_allclose(huber_weights(np.array([[0.3, 0.4], [3.0, 4.0]]), 1.0), [1.0, 0.2])
 
 
 def test_the_damping_grows_after_steps_that_fall_short_of_their_prediction_and_shrinks_after_good_ones() -> None:
