@@ -39,6 +39,10 @@ def control_options(func):
         click.option("--min-points", type=click.IntRange(min=0), default=0,
                      help="Hold still while fewer points than this take part in the solve (0: never). Stops a "
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
+        click.option("--robust-px", type=click.FloatRange(min=0), default=0.0,
+                     help="Huber scale of the solve, in the run's pixels: a point whose desired motion is longer "
+                          "counts less, so a few points the tracker has lost cannot hold the loop at one reference "
+                          "step (0: plain least squares; poppy's square: 1, docs/control.md)."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
         click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.2,
@@ -66,7 +70,7 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
-         min_points, max_step, correction, always_correct, tracking, seed, out, quiet, as_json, scenarios, controllers):
+         min_points, robust_px, max_step, correction, always_correct, tracking, seed, out, quiet, as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -77,7 +81,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
 
     params = ControlParams(method=method, damping=damping, max_step=max_step, adaptive_damping=not fixed_damping,
                            damping_patience=damping_patience, judge_sigmas=judge_sigmas, min_points=min_points,
-                           correction=correction, gate_correction=not always_correct)
+                           robust_px=robust_px, correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking, seed=seed)

@@ -527,6 +527,6 @@ def test_the_command_line_defaults_are_the_controllers(command) -> None:
 
     defaults = {p.name: p.default for p in cli.commands[command].params}
     params = ControlParams()
-    for name in ("damping", "max_step", "min_points", "correction"):
+    for name in ("damping", "max_step", "min_points", "robust_px", "correction"):
         assert defaults[name] == getattr(params, name), name
     assert defaults["always_correct"] == (not params.gate_correction)
