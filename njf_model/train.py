@@ -186,6 +186,27 @@ def _make_optimizer(field: NeuralJacobianField, config: TrainConfig, step: int):
     return optimizer, scheduler, jacobian_phase
 
 
+def _metrics_kept_to(run: Path, step: int) -> float:
+    """On resume: keep metrics.jsonl's rows up to the checkpoint's step and return the training seconds
+    they reached. A run stopped after its last checkpoint logged steps that the resumed run trains
+    again; their rows would appear twice, and ``seconds`` would start again from 0."""
+    path = run / "metrics.jsonl"
+    if not path.exists():
+        return 0.0
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:  # a line cut short by the kill
+            continue
+        if isinstance(row, dict) and row.get("step", step + 1) <= step:
+            kept.append(row)
+    temporary = path.with_name(".metrics.jsonl.partial")
+    temporary.write_text("".join(json.dumps(row) + "\n" for row in kept))
+    os.replace(temporary, path)
+    return float(kept[-1].get("seconds", 0.0)) if kept else 0.0
+
+
 def _checkpoint_path(run: Path, step: int) -> Path:
     return run / "checkpoints" / f"step-{step:06d}.pt"
 
@@ -307,6 +328,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
             "sources": index["sources"]})
     end = min(config.steps, until) if until is not None else config.steps
     rays_per_step = config.batch_size * config.rays_per_image * world
+    seconds_before = _metrics_kept_to(run, start) if rank == 0 and checkpoint is not None else 0.0
     last_log, last_log_step, started = time.perf_counter(), start, time.perf_counter()
     losses = {}
     if progress is not None:
@@ -338,7 +360,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                       "learning_rate": scheduler.get_last_lr()[0], "jacobian_phase": jacobian_phase,
                       "box_ray_fraction": float(batch.hit.float().mean()),  # of this step's rays, those sampled
                       "rays_per_s": rays_per_step * (done - last_log_step) / max(now - last_log, 1e-9),
-                      "seconds": now - started}
+                      "seconds": seconds_before + now - started}  # training time, across resumes
             with open(run / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
             last_log, last_log_step = now, done

@@ -191,6 +191,21 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(shards: Path, train
         assert torch.equal(whole[name], resumed[name]), name
 
 
+def test_a_run_stopped_after_its_checkpoint_resumes_with_one_metrics_row_per_step(shards: Path, tmp_path: Path) -> None:
+    run = tmp_path / "stopped-late"
+    assert njf("train", shards, "--out", run, "--steps", "40", *TINY, "--until", "20", "--quiet") == 0
+    before = metrics(run)
+    # What a run killed at step 27 leaves: a row for a step after its last checkpoint, and a line cut short.
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({**before[-1], "step": 25, "seconds": before[-1]["seconds"] + 1.0}) + "\n" + '{"step": 2')
+    assert njf("train", shards, "--out", run, "--resume", "--quiet") == 0
+    after = metrics(run)
+    assert [row["step"] for row in after] == list(range(5, 41, 5))
+    assert after[:len(before)] == before
+    seconds = [row["seconds"] for row in after]
+    assert seconds == sorted(seconds) and seconds[len(before)] > before[-1]["seconds"]  # training time carries on
+
+
 def test_a_new_run_refuses_an_existing_folder_and_resume_needs_one(shards: Path, trained: Path,
                                                                     tmp_path: Path) -> None:
     assert njf("train", shards, "--out", trained, "--steps", "5", *TINY, "--quiet") == 1
