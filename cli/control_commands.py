@@ -41,8 +41,8 @@ def control_options(func):
                           "loop whose tracker lost the robot from driving it to its limits; can also stall one."),
         click.option("--robust-px", type=click.FloatRange(min=0), default=0.0,
                      help="Huber scale of the solve, in the run's pixels: a point whose desired motion is longer "
-                          "counts less (0: plain least squares). 1 helped one poppy run on the clean square and "
-                          "hurt behind occluders and the Broyden baseline (docs/control.md)."),
+                          "counts less (0: plain least squares). NJF's solve only: the Broyden baseline, which it "
+                          "made worse, keeps plain least squares. Measured in docs/control.md."),
         click.option("--max-step", type=click.FloatRange(min=1e-4, max=2), default=0.08,
                      help="Largest command change per channel per step (normalised)."),
         click.option("--correction", type=click.FloatRange(min=0, max=1), default=0.2,

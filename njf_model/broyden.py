@@ -10,13 +10,16 @@ s = (x_1, y_1, ..., x_N, y_N) (2N,) per normalised command (2N x n), is estimate
 - Every later step solves the same damped, bounded least squares as the NJF controller
   (:func:`njf_model.control.solve`) and then corrects the estimate with Broyden's rank-one
   update from the motion actually observed:  J <- J + α (Δs - J Δu) Δuᵀ / (Δuᵀ Δu).
+  The NJF controller's Huber scale (``robust_px``) is not applied: it made this baseline worse
+  on every task it was measured on (docs/control-history.md), and a setting tried on NJF should
+  not weaken the baseline it is compared with.
 
 Points not seen in both frames are left out of the update (their rows keep their estimate).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,7 +38,7 @@ class BroydenController:
 
     def __init__(self, n_points: int, n_commands: int, params: BroydenParams = BroydenParams(),
                  control: ControlParams = ControlParams()):
-        self.params, self.control = params, control
+        self.params, self.control = params, replace(control, robust_px=0.0)  # plain least squares, as above
         self.J = np.zeros((n_points, 2, n_commands))
         self.n = n_commands
         self._probing = 0  # next channel to probe; n when done

@@ -96,7 +96,8 @@ class ControlParams:
     # Huber scale (model px) of the solve: a point whose desired motion is longer than this counts with
     # weight robust_px / |e|, so a few points the tracker has put far from where they are cannot pull the
     # step towards them at the others' cost (0: plain least squares). In pixels: with 3D targets the errors
-    # are metres, and a scale of a few units leaves every weight at 1.
+    # are metres, and a scale of a few units leaves every weight at 1. The NJF controller's only: the
+    # Broyden baseline solves without it (njf_model/broyden.py).
     robust_px: float = 0.0
 
     def __post_init__(self):

@@ -284,6 +284,23 @@ def test_broyden_learns_a_linear_plant() -> None:
     np.testing.assert_allclose(u, goal_u, atol=1e-3)
 
 
+def test_the_broyden_baseline_keeps_plain_least_squares_when_njf_gets_a_huber_scale() -> None:
+    rng = np.random.default_rng(2)
+    estimate = rng.normal(size=(12, 2, 3)) * 10
+    points, targets = rng.normal(size=(12, 2)), rng.normal(size=(12, 2))
+    targets[:2] += 8.0  # two points far off, which a Huber scale would down-weight
+
+    def first_solved_step(control: ControlParams) -> np.ndarray:
+        controller = BroydenController(12, 3, control=control)
+        controller.J[:], controller._probing = estimate, 3  # exploration done
+        return controller.step(points, targets, np.ones(12, bool), np.zeros(3))
+
+    plain = ControlParams(max_step=0.5)
+    assert not np.allclose(solve(estimate, targets - points, np.zeros(3), replace(plain, robust_px=1.0)),
+                           solve(estimate, targets - points, np.zeros(3), plain))  # the scale matters here
+    np.testing.assert_array_equal(first_solved_step(replace(plain, robust_px=1.0)), first_solved_step(plain))
+
+
 def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
     from njf_data.errors import NjfError
     from njf_model.closed_loop import Reference, keep_robot_points, lift_reference
