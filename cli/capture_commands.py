@@ -136,7 +136,7 @@ def capture_record(app: AppContext, dataset: Path, driver: str, driver_options: 
 @click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path, dir_okay=False))
 @dataset_argument
 @click.option("--mapping", "mapping_file", required=True, type=click.Path(path_type=Path, dir_okay=False),
-              help="Topic mapping (JSON, or TOML for a .toml file; schemas/import-mapping.schema.json).")
+              help="Topic mapping (JSON, or TOML for a .toml file, YAML for .yaml/.yml; schemas/import-mapping.schema.json).")
 @stage_options
 @json_option
 @click.pass_obj

@@ -54,7 +54,7 @@ class TrainProgress:
               help="Train on this dataset's shards too, pooled with DATASET's: another capture of the same robot "
                    "and rig, sharded alike (repeatable).")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="A TOML or JSON file of settings (see njf_model/config.py).")
+              help="A TOML, YAML or JSON file of settings, by its suffix (see njf_model/config.py).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override one setting, e.g. --set model.width=96 (repeatable).")
 @click.option("--steps", type=click.IntRange(min=1), help="Training steps (overrides the config).")

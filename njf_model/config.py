@@ -1,4 +1,4 @@
-"""Training configuration: defaults, a TOML or JSON file, and command-line overrides.
+"""Training configuration: defaults, a TOML, YAML or JSON file, and command-line overrides.
 
 Every run saves its resolved configuration (``config.json`` in the run folder), so what a
 run did can always be read back.
@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from njf_data.errors import NjfError
+from njf_data.settings_file import read_settings_document
 
 
 @dataclass
@@ -21,6 +21,7 @@ class ModelConfig:
     feature_dim: int = 64
     encoder_widths: tuple[int, ...] = (32, 64, 128)  # channels of each stride-2 stage
     encoder_refine_blocks: int = 0  # residual 3x3 blocks on the mixed half-resolution features (encoder.py)
+    encoder_stage_blocks: tuple[int, ...] = ()  # extra residual blocks at the end of each stage; (): none
     width: int = 96
     layers: int = 4
     frequencies: int = 6
@@ -128,21 +129,10 @@ def _flatten(values: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def load_config(path: Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
-    """Defaults, then the file (``.toml`` or ``.json``), then ``key=value`` overrides."""
+    """Defaults, then the file (``.toml``, ``.yaml``/``.yml`` or ``.json``), then ``key=value`` overrides."""
     config = TrainConfig()
     if path is not None:
-        path = Path(path)
-        try:
-            if path.suffix == ".toml":
-                if sys.version_info < (3, 11):
-                    raise NjfError(f"{path}: TOML configs need Python 3.11 or newer; use a .json config")
-                import tomllib
-
-                values = tomllib.loads(path.read_text())
-            else:
-                values = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise NjfError(f"cannot read config {path}: {e}") from None
+        values = read_settings_document(path, "config")
         for key, value in _flatten(values).items():
             _set(config, key, value)
     for item in overrides or []:

@@ -7,12 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from conftest import njf, njf_output
 from njf_data.capture import read_episode
 from njf_data.dataset import Dataset
-from njf_data.errors import NjfError
+from njf_data.capture.mapping import read_mapping_document
+from njf_data.errors import NjfError, SchemaError
 
 TIME = "builtin_interfaces/Time"
 HEADER = "std_msgs/Header"
@@ -173,6 +175,22 @@ def _toml(mapping: dict) -> str:
     for camera in mapping["cameras"]:
         lines += ["[[cameras]]"] + [f"{k} = {json.dumps(v)}" for k, v in camera.items()]
     return "\n".join(lines) + "\n"
+
+
+def test_a_mapping_reads_the_same_as_json_toml_or_yaml(tmp_path: Path) -> None:
+    mapping = {"robot": {"name": "finger", "source": "sim"},
+               "cameras": [{"id": "cam00", "color": "/cam00/color", "depth": "/cam00/depth", "K": [500.0, 0, 320, 0,
+                                                                                                 500.0, 240, 0, 0, 1]}],
+               "commands": {"topic": "/robot/command", "channels": [{"name": "m1", "low": -1.0, "high": 1.0}]},
+               "steps": {"settled_topic": "/capture/events"}, "tolerance_s": 0.001}
+    (tmp_path / "mapping.json").write_text(json.dumps(mapping))
+    (tmp_path / "mapping.toml").write_text(_toml(mapping))
+    (tmp_path / "mapping.yaml").write_text(yaml.safe_dump(mapping))
+    read = [read_mapping_document(tmp_path / f"mapping.{kind}") for kind in ("json", "toml", "yaml")]
+    assert read[0] == mapping and read[1] == mapping and read[2] == mapping
+    (tmp_path / "bad.yml").write_text("cameras: [\n")
+    with pytest.raises(SchemaError, match="bad.yml is not valid YAML .*; fix the mapping file"):
+        read_mapping_document(tmp_path / "bad.yml")
 
 
 def test_a_mapping_naming_a_missing_topic_is_one_line_and_writes_nothing(direct: Dataset, tmp_path: Path,

@@ -1,14 +1,12 @@
 """The topic mapping of `njf capture import`: which topics are which camera and command.
 
-A mapping is a JSON or TOML file checked against ``schemas/import-mapping.schema.json``
+A mapping is a JSON, TOML or YAML file checked against ``schemas/import-mapping.schema.json``
 (docs/real-rigs.md shows one). It is plain data here; :mod:`njf_data.capture.importer`
 applies it to a recording.
 """
 
 from __future__ import annotations
 
-import json
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -18,6 +16,7 @@ import numpy as np
 from njf_data.dataset import CommandChannel
 from njf_data.errors import NjfError, SchemaError
 from njf_data.jsonio import validate
+from njf_data.settings_file import read_settings_document
 
 MAPPING_SCHEMA = "import-mapping.schema.json"
 DEFAULT_TOLERANCE_S = 0.05
@@ -72,17 +71,8 @@ class Mapping:
 
 
 def read_mapping_document(path: Path | str) -> dict:
-    """The mapping file's content: TOML for a ``.toml`` file, JSON otherwise."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise NjfError(f"cannot read the mapping file {path} ({e.strerror}); check the path") from None
-    try:
-        return tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
-        kind = "TOML" if path.suffix == ".toml" else "JSON"
-        raise SchemaError(f"{path} is not valid {kind} ({e}); fix the mapping file") from None
+    """The mapping file's content: TOML for a ``.toml`` file, YAML for ``.yaml``/``.yml``, JSON otherwise."""
+    return read_settings_document(path, "mapping file", SchemaError)
 
 
 def parse_mapping(document: dict[str, Any], source: Path | str) -> Mapping:
