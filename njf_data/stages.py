@@ -26,6 +26,7 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -433,10 +434,30 @@ def run_stage(
                      time.perf_counter() - started)
 
 
+PARENT_CHECK_S = 0.25  # how often a worker looks whether the process that started it is still there
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Pool worker initializer: exit as soon as the stage's process is gone.
+
+    Ctrl-C reaches the workers too, but a stage killed on its own (SIGKILL, or SIGTERM from a job
+    scheduler) leaves them behind: they would go on computing the units already queued to them,
+    without the stage's lock, into the staging folder that the rerun clears, and then wait forever
+    on a queue nobody feeds. Reparented workers see a new parent pid.
+    """
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="njf-parent-watch", daemon=True).start()
+
+
 def _run_in_processes(stage: Stage, pending: list[str], context: Callable[[str], UnitContext],
                       commit: Callable[[UnitContext, tuple], None], workers: int) -> None:
     """Compute units in spawned processes, committing each in this process as it finishes."""
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         in_flight = {}
         queue = list(pending)
         try:

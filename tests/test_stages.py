@@ -69,6 +69,35 @@ def test_sigkill_mid_stage_then_rerun_matches_uninterrupted_run(tmp_path: Path, 
     assert states(killed)["square"] == "done"
 
 
+def _alive(pid: int) -> bool:
+    """A process that exists and is not a zombie (an orphan's zombie waits for whoever adopted it)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_workers_exit_when_their_stage_is_killed(tmp_path: Path) -> None:
+    killed = make_dataset(tmp_path / "killed")
+    pids = tmp_path / "pids"
+    env = {**os.environ, "NJF_TOY_SLEEP": "0.5", "NJF_TOY_PIDS": str(pids), "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, str(DRIVER), str(killed.root), "1", "2"], env=env)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(computed(pids)) < 3:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    workers = {int(pid) for pid in computed(pids)}
+    assert len(workers) == 2, "both workers should have started units before the kill"
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.05)
+    assert not any(_alive(pid) for pid in workers), "a worker outlived the stage that started it"
+    assert len(read_record(killed, "square").units) < 10  # the kill landed mid-stage
+
+
 def test_rerun_with_same_key_computes_nothing(dataset: Dataset, tmp_path: Path, monkeypatch) -> None:
     run_stage(dataset, SQUARE, PARAMS)
     monkeypatch.setenv("NJF_TOY_LOG", str(tmp_path / "log"))

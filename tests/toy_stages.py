@@ -3,7 +3,8 @@
 ``square`` writes one file per unit; ``total`` reads square's record and sums it. The
 environment steers them without touching their parameters (which would change the key):
 NJF_TOY_LOG appends each computed unit's id to a file, NJF_TOY_SLEEP slows each unit,
-NJF_TOY_FAIL makes the named unit raise.
+NJF_TOY_FAIL makes the named unit raise, NJF_TOY_PIDS appends the pid of the process computing
+each unit to a file.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ def compute_square(ctx: UnitContext) -> dict:
     if log:
         with open(log, "a") as f:
             f.write(ctx.unit + "\n")
+    pids = os.environ.get("NJF_TOY_PIDS")
+    if pids:
+        with open(pids, "a") as f:
+            f.write(f"{os.getpid()}\n")
     time.sleep(float(os.environ.get("NJF_TOY_SLEEP", "0")))
     if os.environ.get("NJF_TOY_FAIL") == ctx.unit:
         raise RuntimeError(f"unit {ctx.unit} failed on purpose")
