@@ -37,6 +37,15 @@ def checked_widths(widths) -> tuple[int, ...]:
     return widths
 
 
+def checked_stage_blocks(blocks, widths: tuple[int, ...]) -> tuple[int, ...]:
+    """Extra residual blocks per stage as a tuple (empty: none), or a clear error."""
+    blocks = tuple(blocks)
+    if blocks and (len(blocks) != len(widths) or any(not isinstance(b, int) or b < 0 for b in blocks)):
+        raise NjfError(f"model.encoder_stage_blocks={list(blocks)}: give one whole number (0 or more) per stage "
+                       f"of model.encoder_widths={list(widths)}, e.g. {[0] + [1] * (len(widths) - 1)}, or [] for none")
+    return blocks
+
+
 def checked_refine_blocks(blocks, feature_dim: int) -> int:
     """The number of refine blocks, or a clear error: a whole number, on features GroupNorm can split."""
     if not isinstance(blocks, int) or blocks < 0:
@@ -48,7 +57,7 @@ def checked_refine_blocks(blocks, feature_dim: int) -> int:
 
 
 class _Refine(nn.Module):
-    """A residual pair of 3x3 convolutions on the mixed half-resolution features.
+    """A residual pair of 3x3 convolutions, on the mixed half-resolution features or within a stage.
 
     The 1x1 mix only adds the levels pixel by pixel: a fine feature on a thin link cannot be
     read in the light of the coarse context around it. These layers can. The second
@@ -75,16 +84,24 @@ class ImageEncoder(nn.Module):
     sees: three stages see about 43 pixels of the input, four about 91. A link's depth depends
     on the pose of the links before it, which a small window does not show. ``refine_blocks``
     residual 3x3 blocks then work on the mixed features at half resolution (:class:`_Refine`).
+    ``stage_blocks`` (one entry per stage, or empty) adds residual blocks at the end of a stage:
+    a block at 1/4 or 1/8 resolution costs a sixteenth or a sixty-fourth of one at 1/2, so depth
+    can be added where the pose of the arm is read, for little of a training step.
     """
 
     downsampling = 2
 
-    def __init__(self, feature_dim: int = 64, widths: tuple[int, ...] = (32, 64, 128), refine_blocks: int = 0):
+    def __init__(self, feature_dim: int = 64, widths: tuple[int, ...] = (32, 64, 128), refine_blocks: int = 0,
+                 stage_blocks: tuple[int, ...] = ()):
         super().__init__()
         widths = checked_widths(widths)
         checked_refine_blocks(refine_blocks, feature_dim)
+        stage_blocks = checked_stage_blocks(stage_blocks, widths) or (0,) * len(widths)
         inputs = (3,) + widths[:-1]
-        self.stages = nn.ModuleList([_block(c_in, c_out, 2) for c_in, c_out in zip(inputs, widths)])
+        self.stages = nn.ModuleList([
+            nn.Sequential(_block(c_in, c_out, 2), *[_Refine(c_out) for _ in range(blocks)]) if blocks
+            else _block(c_in, c_out, 2)
+            for c_in, c_out, blocks in zip(inputs, widths, stage_blocks)])
         self.mix = nn.Conv2d(sum(widths), feature_dim, 1)
         self.refine = nn.Sequential(*[_Refine(feature_dim) for _ in range(refine_blocks)])
         self.feature_dim = feature_dim

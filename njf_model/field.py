@@ -49,6 +49,7 @@ class FieldConfig:
     feature_dim: int = _ARCHITECTURE.feature_dim
     encoder_widths: tuple[int, ...] = _ARCHITECTURE.encoder_widths
     encoder_refine_blocks: int = _ARCHITECTURE.encoder_refine_blocks
+    encoder_stage_blocks: tuple[int, ...] = _ARCHITECTURE.encoder_stage_blocks
     width: int = _ARCHITECTURE.width
     layers: int = _ARCHITECTURE.layers
     frequencies: int = _ARCHITECTURE.frequencies
@@ -111,7 +112,8 @@ class NeuralJacobianField(nn.Module):
     def __init__(self, config: FieldConfig):
         super().__init__()
         self.config = config
-        self.encoder = ImageEncoder(config.feature_dim, tuple(config.encoder_widths), config.encoder_refine_blocks)
+        self.encoder = ImageEncoder(config.feature_dim, tuple(config.encoder_widths), config.encoder_refine_blocks,
+                                    tuple(config.encoder_stage_blocks))
         encoded = 3 + 6 * config.frequencies
         # The first layer acts on [encoding(x), features(x)]; its feature half (and the skip that
         # feeds features in again halfway, as pixelNeRF does) is linear, and so is bilinear

@@ -42,7 +42,7 @@ from njf_data.stages import dataset_status
 from njf_model.batch import StepBatch, collate, make_batch
 from njf_model.bounds import robot_box_from_shards
 from njf_model.config import TRAINING_BEFORE_SETTINGS_EXISTED, TrainConfig, from_json, to_json
-from njf_model.encoder import checked_refine_blocks, checked_widths
+from njf_model.encoder import checked_refine_blocks, checked_stage_blocks, checked_widths
 from njf_model.field import BEFORE_SETTINGS_EXISTED, JACOBIAN_FORMS, FieldConfig, NeuralJacobianField
 from njf_model.losses import LossWeights, input_depth_loss, rendering_losses
 from njf_model.render import render_rays_that_hit
@@ -291,6 +291,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
     checked_widths(config.model.encoder_widths)
     checked_refine_blocks(config.model.encoder_refine_blocks, config.model.feature_dim)
+    checked_stage_blocks(config.model.encoder_stage_blocks, tuple(config.model.encoder_widths))
     encoder_size = tuple(side * config.model.crop_scale for side in index["resolution"])
     field_config = FieldConfig(n_commands=n_commands, scene_depth_m=typical_depth, scene_scale_m=scale,
                                near_m=near, far_m=far, input_size=encoder_size, **world_coordinates,

@@ -275,6 +275,32 @@ def test_encoder_widths_must_be_multiples_of_eight(shards: Path, tmp_path: Path,
     assert not (tmp_path / "bad").exists()
 
 
+def test_encoder_stage_blocks_need_one_entry_per_stage(shards: Path, tmp_path: Path, capsys) -> None:
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set",
+               "model.encoder_stage_blocks=[0,1]", "--quiet") == 1
+    assert "model.encoder_stage_blocks=[0, 1]: give one whole number (0 or more) per stage" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_an_encoder_with_stage_blocks_starts_as_the_one_without() -> None:
+    torch.manual_seed(0)
+    plain = ImageEncoder(16, (8, 16, 16))
+    deeper = ImageEncoder(16, (8, 16, 16), stage_blocks=(0, 1, 2))
+    assert sum(p.numel() for p in deeper.parameters()) > sum(p.numel() for p in plain.parameters())
+    # The stages' first layers carry over (under a deeper stage's ".0."); the blocks start as identities.
+    shared = {}
+    for name, value in plain.state_dict().items():
+        parts = name.split(".")
+        if parts[0] == "stages" and parts[1] != "0":
+            name = ".".join(parts[:2] + ["0"] + parts[2:])
+        shared[name] = value
+    missing, unexpected = deeper.load_state_dict(shared, strict=False)
+    assert not unexpected and missing and all(".layers." in m for m in missing)  # only the blocks are new
+    images = torch.randint(0, 256, (2, 24, 32, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.allclose(deeper(images), plain(images))
+
+
 def test_a_probability_outside_zero_to_one_is_refused(shards: Path, tmp_path: Path, capsys) -> None:
     assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set",
                "background_probability=1.5", "--quiet") == 1
