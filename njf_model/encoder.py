@@ -85,8 +85,9 @@ class ImageEncoder(nn.Module):
     on the pose of the links before it, which a small window does not show. ``refine_blocks``
     residual 3x3 blocks then work on the mixed features at half resolution (:class:`_Refine`).
     ``stage_blocks`` (one entry per stage, or empty) adds residual blocks at the end of a stage:
-    a block at 1/4 or 1/8 resolution costs a sixteenth or a sixty-fourth of one at 1/2, so depth
-    can be added where the pose of the arm is read, for little of a training step.
+    a block at 1/4 or 1/8 resolution does a sixteenth or a sixty-fourth of the arithmetic of one
+    at 1/2, where the pose of the arm is read. (Measured, ``(0, 1, 1)`` still made a training step
+    18 % slower and did not fit better: docs/training.md.)
     """
 
     downsampling = 2
