@@ -84,3 +84,11 @@ def test_a_bad_config_file_is_refused_in_one_line_that_names_the_problem(tmp_pat
 def test_a_missing_config_file_says_to_check_the_path(tmp_path: Path) -> None:
     with pytest.raises(NjfError, match="cannot read the config .*missing.yaml .*check the path"):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_the_shipped_accuracy_recipe_is_the_documented_command_line() -> None:
+    recipe = Path(__file__).parent.parent / "examples" / "train-poppy-accuracy.yaml"
+    command_line = ["steps=8000", "background_probability=0", "patch_probability=0", "input_view_fraction=0.75",
+                    "threads=2"]
+    assert load_config(recipe) == load_config(None, command_line)
+    assert load_config(recipe) != TrainConfig()
