@@ -77,7 +77,7 @@ def controller_results(entry: dict, controllers: tuple[str, ...]):
 
 def aggregate(loops: list[dict]) -> dict:
     return {"mean_final_marker_error_mm": float(np.mean([loop["final_marker_error_mm"] for loop in loops])),
-            "reached": sum(loop["stop_reason"] == "reached" for loop in loops), "loops": loops}
+            "reached": sum(loop["stop_reason"] in ("reached", "converged") for loop in loops), "loops": loops}
 
 
 def main() -> None:

@@ -13,7 +13,8 @@ by tracking it from the current reference frame into the live frame (pyramidal L
 points, checked by tracking back: a point that does not return within ``fb_px`` is not visible), so the desired
 motion never accumulates chaining drift. The loop first brings the robot to the reference's first
 frame, then advances one reference step whenever the RMS desired motion is under the task's
-``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``.
+``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``; with
+``final_patience`` it also stops once the last step's RMS has stopped falling.
 
 Images: the sim renders the rig camera at the capture resolution; the model sees it resized to the
 run's resolution (K scaled exactly); tracking runs at ``track_scale`` times that resolution and
@@ -53,6 +54,7 @@ FINGERTIP_PREFIX = "fingertip"  # markers (sites njf_marker_fingertip_*) that th
 # the occluded scenes' posts hide 55-60% of poppy's points for good, and at 0.5 neither controller
 # could ever advance; a quarter (50 of 200 points) still judges the pose on many points.
 MIN_VISIBLE = 0.25
+FINAL_GAIN = 0.05  # final_patience: a new low at the last reference step is 5 % under the previous one
 RETRY_BELOW = 0.1  # under this share of the points found from reference frame k, look again from k - 1 (locate)
 
 
@@ -79,6 +81,12 @@ class Task:
     # moves on to the next anyway (0: never). A tracker that has lost part of the robot can read
     # above the threshold for good, and the loop then spends its step budget holding one target.
     advance_after: int = 0
+    # At the last reference step, stop once the RMS has not set a new low (by FINAL_GAIN) for this many
+    # commands (0: only final_px stops the loop). Lucas-Kanade reads a point that is still some way
+    # off as nearly there, so a threshold the tracker crosses early stops the loop centimetres short;
+    # servoing on while the reading still falls closes most of that (docs/control-history.md,
+    # thirty-ninth session).
+    final_patience: int = 0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -100,12 +108,13 @@ class Task:
             middles = (commands[:-1] + commands[1:]) / 2
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
-                "advance_after", "points", "track_scale", "description"}
-        advance_after = data.get("advance_after", 0)
-        # bool is an int in Python, but `true` here is a mistake, not one command
-        if not isinstance(advance_after, int) or isinstance(advance_after, bool) or advance_after < 0:
-            raise NjfError(f"task {data.get('name')}: advance_after={advance_after!r} must be a whole "
-                           "number of commands, 0 (never move on unreached) or more")
+                "advance_after", "final_patience", "points", "track_scale", "description"}
+        for key, zero in (("advance_after", "never move on unreached"), ("final_patience", "stop on final_px only")):
+            value = data.get(key, 0)
+            # bool is an int in Python, but `true` here is a mistake, not one command
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise NjfError(f"task {data.get('name')}: {key}={value!r} must be a whole "
+                               f"number of commands, 0 ({zero}) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -535,6 +544,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     snap_at = set(np.linspace(0, task.max_steps, snapshots).astype(int).tolist())
     advanced = 0  # reference steps advanced on the current frame
     held = 0  # commands sent towards the current reference step
+    lowest, since_lowest = np.inf, 0  # at the last reference step: its lowest RMS, and commands since
     while True:
         step, rgb = result.steps, world.frame()
         # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
@@ -560,6 +570,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
         expected = on_robot.sum() if on_robot is not None else len(visible)
+        converged = False  # settled at the last reference step (final_patience)
         done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.sum() >= MIN_VISIBLE * expected
         if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
             done = False  # this frame has advanced its share: a command towards the new target first
@@ -567,13 +578,20 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             result.skipped_reference_steps += 1  # held long enough: on to the next target, not reached
             k, advanced, held = k + 1, advanced + 1, 0
             continue
-        last = (done and k == K_ref - 1) or step == task.max_steps
+        if k == K_ref - 1 and task.final_patience and not done:
+            if rms < (1.0 - FINAL_GAIN) * lowest:
+                lowest, since_lowest = rms, 0
+            else:
+                since_lowest += 1
+            # settled only while enough points are seen: a reading from a few is a stall, not an arrival
+            converged = since_lowest >= task.final_patience and visible.sum() >= MIN_VISIBLE * expected
+        last = (done and k == K_ref - 1) or converged or step == task.max_steps
         if last and result.snapshots[-1][0] != step:
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
-        if done:
+        if done or converged:
             result.per_step_marker_error_mm.append(_marker_error_mm(markers, reference.markers[k]))
             if k == K_ref - 1:
-                result.reached, result.stop_reason = True, "reached"
+                result.reached, result.stop_reason = True, "converged" if converged else "reached"
                 break
             k, advanced, held = k + 1, advanced + 1, 0
             continue  # the next target from the same frame: no command was sent, no step spent

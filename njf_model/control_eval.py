@@ -96,6 +96,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 **({"oracle_error": oracle_error.to_json()} if oracle_error is not None else {}),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
                 "max_advance": task.max_advance, "advance_after": task.advance_after,
+                "final_patience": task.final_patience,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
     pictures = {}

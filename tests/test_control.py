@@ -436,6 +436,37 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
         Task.from_json(json.loads(write_task(tmp_path, targets="world").read_text()))
 
 
+def test_final_patience_stops_the_loop_once_the_last_step_stops_improving(finger_run, tmp_path: Path) -> None:
+    from njf_data.errors import NjfError
+    from njf_model.closed_loop import FINAL_GAIN, OracleError, Task
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    # final_px 0 is never met, and every step but the last reads as reached at once: without
+    # final_patience the loop servos on the last step to its step limit; with it, it stops there as
+    # soon as its RMS has gone `patience` frames without a new low. The oracle's positions get a
+    # tracker's noise, which the RMS levels out on (exact ones fall geometrically to nothing).
+    patience, limit = 3, 40
+    stops = {}
+    for value in (0, patience):
+        task = str(write_task(tmp_path, name=f"settle{value}", advance_px=1e3, final_px=0.0, max_steps=limit,
+                              final_patience=value))
+        document, _ = control(run, task, dataset=dataset, tracking="oracle", controllers=("njf",),
+                              oracle_error=OracleError(noise_px=0.2))
+        clean = document["scenarios"]["clean"]
+        assert document["final_patience"] == value
+        stops[value] = clean
+    assert stops[0]["stop_reason"] == "step_limit" and stops[0]["steps"] == limit
+    settled = stops[patience]
+    assert settled["stop_reason"] == "converged" and settled["reached"] and settled["steps"] < limit
+    assert settled["reference_steps_done"] == settled["reference_steps"]
+    rms = [t["rms_px"] for t in settled["distance_to_goal"]]
+    lowest = min(rms[:-patience])
+    assert all(r >= (1 - FINAL_GAIN) * lowest for r in rms[-patience:])  # no new low in its last frames
+    with pytest.raises(NjfError, match="final_patience=-2 must be a whole number"):
+        Task.from_json(json.loads(write_task(tmp_path, final_patience=-2).read_text()))
+
+
 def test_the_oracle_tracker_gives_the_true_positions(finger_run, tmp_path: Path) -> None:
     from njf_model.control_eval import control
 
