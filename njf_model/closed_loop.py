@@ -83,9 +83,9 @@ class Task:
     advance_after: int = 0
     # At the last reference step, stop once the RMS has not set a new low (by FINAL_GAIN) for this many
     # commands (0: only final_px stops the loop). Lucas-Kanade reads a point that is still some way
-    # off as nearly there, so a threshold the tracker crosses early stops the loop centimetres short;
-    # servoing on while the reading still falls closes most of that (docs/control-history.md,
-    # thirty-ninth session).
+    # off as nearly there, so poppy's tasks servo on to a final_px at the tracker's floor; this stops
+    # such a loop once its reading has levelled out. Off in poppy's tasks: a loop that holds for tens
+    # of steps and then moves on is stopped in its hold (docs/control-history.md, thirty-ninth session).
     final_patience: int = 0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
