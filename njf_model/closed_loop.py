@@ -570,8 +570,9 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
         expected = on_robot.sum() if on_robot is not None else len(visible)
+        enough_seen = visible.sum() >= MIN_VISIBLE * expected
         converged = False  # settled at the last reference step (final_patience)
-        done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and visible.sum() >= MIN_VISIBLE * expected
+        done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and enough_seen
         if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
             done = False  # this frame has advanced its share: a command towards the new target first
         if not done and k < K_ref - 1 and task.advance_after and held >= task.advance_after:
@@ -584,7 +585,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             else:
                 since_lowest += 1
             # settled only while enough points are seen: a reading from a few is a stall, not an arrival
-            converged = since_lowest >= task.final_patience and visible.sum() >= MIN_VISIBLE * expected
+            converged = since_lowest >= task.final_patience and enough_seen
         last = (done and k == K_ref - 1) or converged or step == task.max_steps
         if last and result.snapshots[-1][0] != step:
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
