@@ -64,7 +64,7 @@ def parse_params(items: list[str]) -> ControlParams:
 def summary(seed: int, result: dict) -> dict:
     return {"seed": seed, "final_marker_error_mm": result["final_marker_error_mm"], "steps": result["steps"],
             "reference_steps_done": result["reference_steps_done"], "reference_steps": result["reference_steps"],
-            "stop_reason": result["stop_reason"]}
+            "stop_reason": result["stop_reason"], "reached": result["reached"]}
 
 
 def controller_results(entry: dict, controllers: tuple[str, ...]):
@@ -77,7 +77,7 @@ def controller_results(entry: dict, controllers: tuple[str, ...]):
 
 def aggregate(loops: list[dict]) -> dict:
     return {"mean_final_marker_error_mm": float(np.mean([loop["final_marker_error_mm"] for loop in loops])),
-            "reached": sum(loop["stop_reason"] in ("reached", "converged") for loop in loops), "loops": loops}
+            "reached": sum(loop["reached"] for loop in loops), "loops": loops}
 
 
 def main() -> None:
