@@ -2,12 +2,14 @@
 
 Times what the loop does per step (njf_model.closed_loop / control): locating the tracked points
 in the live frame (``closed_loop.locate``: pyramidal Lucas-Kanade forward and back, at
-``--track-scale`` times the model's resolution), encoding the frame, rendering the points'
+``--track-scale`` times the model's resolution, then refined on the template's robot pixels, here a
+mask that covers every window, so every point is refined; ``--tracking lk-plain``: without the
+refinement), encoding the frame, rendering the points'
 surface Jacobians (depth-guided after the first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
 stand in for the camera and the robot, are not timed. With ``--run`` a trained run is timed;
 otherwise a field of the default configuration with untrained weights (the same cost).
 
-    PYTHONPATH=. python benchmarks/bench_control.py [--run RUN] [--points 200] [--threads 1]
+    PYTHONPATH=. python benchmarks/bench_control.py [--run RUN] [--points 200] [--threads 1] [--tracking lk|lk-plain]
 
 Prints one JSON object naming the machine and its load average.
 """
@@ -41,6 +43,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--track-scale", type=float, default=2.5)
+    parser.add_argument("--tracking", choices=("lk", "lk-plain"), default="lk")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96, box_centre_m=(0.0, 0.0, 0.0))
@@ -57,7 +60,8 @@ def main() -> None:
     # A one-frame reference: the live frame is it shifted by 2 pixels, so every point has a true match.
     reference = Reference(gray=np.roll(frame, -2, axis=1)[None, ..., 0], images=np.zeros((1, height, width, 3)),
                           tracks=points[:, None, :], markers=np.zeros((1, 0, 3)), joints=np.zeros((1, 0)),
-                          commands=np.zeros((1, 0)))
+                          commands=np.zeros((1, 0)),
+                          masks=np.ones((1, height, width), np.float32) if args.tracking == "lk" else None)
     u = np.zeros(len(model.command_names))
     times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
     for step in range(args.steps + 1):
@@ -74,7 +78,7 @@ def main() -> None:
         times["total"].append(t_track + sum(out.timings_s.values()))
     median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
-                      "threads": args.threads, "resolution": [width, height], "track_resolution": [tw, th],
+                      "threads": args.threads, "tracking": args.tracking, "resolution": [width, height], "track_resolution": [tw, th],
                       "points": args.points, "run": str(args.run) if args.run else None,
                       "median_ms": median_ms, "loop_hz": 1000.0 / median_ms["total"],
                       "model_hz": 1000.0 / (median_ms["encode"] + median_ms["render"] + median_ms["solve"])},

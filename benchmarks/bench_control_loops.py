@@ -3,10 +3,11 @@ on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
         [--scenario clean] [--track-scale S] [--max-advance N] [--targets 2d|3d] [--set NAME=VALUE]
-        [--no-baseline]
+        [--no-baseline] [--tracking lk|lk-plain]
 
-One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame, as
-`njf eval-control` runs it); ``--track-scale`` overrides the task's tracking resolution (its
+One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame,
+refined on the pixels the run's field shows as robot, as `njf eval-control` runs it; ``--tracking
+lk-plain`` without the refinement); ``--track-scale`` overrides the task's tracking resolution (its
 ``track_scale``, else 2.5 times the run's), ``--max-advance`` the task's ``max_advance`` (the most
 reference steps advanced on one frame), ``--targets`` the task's targets (image points or the
 reference points lifted to the world), ``--set NAME=VALUE`` changes a ControlParams field as in
@@ -41,13 +42,15 @@ def main() -> None:
     parser.add_argument("--targets", choices=TARGET_KINDS, help="image or world targets [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
+    parser.add_argument("--tracking", default="lk", choices=("lk", "lk-plain"),
+                        help="the loop's tracker, or Lucas-Kanade without its weighted refinement")
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
     controllers = ("njf",) if args.no_baseline else ("njf", "broyden")
     loops, started = {name: [] for name in controllers}, time.perf_counter()
     for seed in seeds:
-        document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking="lk",
+        document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking=args.tracking,
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
                               max_advance=args.max_advance, targets=args.targets)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
@@ -55,7 +58,7 @@ def main() -> None:
             print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
-              "seeds": seeds, "targets": document["targets"], "track_scale": args.track_scale,
+              "seeds": seeds, "tracking": args.tracking, "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "track_resolution": document["track_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}

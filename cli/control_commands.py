@@ -52,9 +52,10 @@ def control_options(func):
         click.option("--always-correct", is_flag=True, default=False,
                      help="Use the corrected Jacobians as soon as they are learnt, not only while they "
                           "predict better than the model's."),
-        click.option("--tracking", type=click.Choice(["lk", "oracle"]), default="lk",
-                     help="lk: the loop's tracker; oracle: the sim's true point positions (measures the "
-                          "controller apart from the tracker; sim only, never a deployable setting)."),
+        click.option("--tracking", type=click.Choice(["lk", "lk-plain", "oracle"]), default="lk",
+                     help="lk: the loop's tracker (Lucas-Kanade refined on the pixels the run's field shows "
+                          "as robot); lk-plain: Lucas-Kanade alone; oracle: the sim's true point positions "
+                          "(measures the controller apart from the tracker; sim only, never a deployable setting)."),
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Seed of the loop: the sim robot's noise (backlash, jitter) in the loop and in the filmed reference. "
                           "A loop's outcome varies with it by 10-20 mm on poppy; benchmarks/bench_control_loops.py "

@@ -10,8 +10,9 @@ the sim and seen by the control camera. Its points are the tracker's: a grid of 
 first frame chained through its frames with DIS flow (:func:`njf_data.motion.tracking.track_points`),
 kept where the robot moves. At run time the current position of every reference point is found
 by tracking it from the current reference frame into the live frame (pyramidal Lucas-Kanade on the
-points, checked by tracking back: a point that does not return within ``fb_px`` is not visible), so the desired
-motion never accumulates chaining drift. The loop first brings the robot to the reference's first
+points, checked by tracking back: a point that does not return within ``fb_px`` is not visible; then,
+where the run's field has rendered the robot's mask in the reference frame, refined on the window's
+robot pixels only, :mod:`njf_data.motion.masked_lk`), so the desired motion never accumulates chaining drift. The loop first brings the robot to the reference's first
 frame, then advances one reference step whenever the RMS desired motion is under the task's
 ``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``; with
 ``final_patience`` it also stops once the last step's RMS has stopped falling.
@@ -39,6 +40,7 @@ import numpy as np  # noqa: E402
 from njf_data.commands import denormalize  # noqa: E402
 from njf_data.errors import NjfError  # noqa: E402
 from njf_data.motion.flow import dis_estimator, gray  # noqa: E402
+from njf_data.motion.masked_lk import refine, weighted_templates  # noqa: E402
 from njf_data.motion.tracking import TrackParams, track_points  # noqa: E402
 from njf_data.shards.resample import resize_rgb, scale_intrinsics  # noqa: E402
 from njf_data.sim import Markers, SimRenderer, SimRobot, load_scene, make_rig  # noqa: E402
@@ -261,6 +263,11 @@ class Reference:
     world_points: np.ndarray | None = None  # (N, K, 3) for 3D targets
     truth: PointTruth | None = None  # the sim's truth about the points (evaluation, the oracle tracker)
     on_robot: np.ndarray | None = None  # (N, K) bool: the run's field renders the robot at the point in frame k
+    # (K, H, W) model resolution: the run's field's opacity near the points in each frame (0 elsewhere),
+    # which weights the tracker's template windows (:func:`locate`)
+    masks: np.ndarray | None = None
+    # per reference frame, its points' weighted template windows, made when the loop first tracks from it
+    templates: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def subset(self, rows: np.ndarray) -> Reference:
         """The reference with only the points ``rows``."""
@@ -382,22 +389,48 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
                      truth=point_truth)
 
 
-def _render_reference_points(reference: Reference, model, K, world_from_camera) -> tuple[np.ndarray, np.ndarray]:
+def _render_reference_points(reference: Reference, model, K, world_from_camera,
+                             mask_size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Each reference frame encoded once and every point's ray rendered: (surface points (N, K, 3)
-    world, opacities (N, K))."""
+    world, opacities (N, K), and with ``mask_size`` (W, H) the opacity of every pixel within
+    MASK_MARGIN_PX of a point (K, H, W), 0 elsewhere)."""
     surfaces = np.zeros(reference.tracks.shape[:2] + (3,))
     opacities = np.zeros(reference.tracks.shape[:2])
+    masks = None if mask_size is None else np.zeros((len(reference.images), mask_size[1], mask_size[0]), np.float32)
     for k, image in enumerate(reference.images):
         encoding = model.encode(image, K, world_from_camera)
-        surface, *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
-                                                 reference.tracks[:, k], model.near, model.far,
-                                                 coarse=model.coarse, fine=model.fine, box=model.box)
+        query = model.field.bind(encoding)
+        surface, *_, opacity = surface_jacobians(query, K, world_from_camera, reference.tracks[:, k], model.near,
+                                                 model.far, coarse=model.coarse, fine=model.fine, box=model.box)
         surfaces[:, k], opacities[:, k] = surface.numpy(), opacity.numpy()
-    return surfaces, opacities
+        if masks is not None:
+            rows, cols = _pixels_near(reference.tracks[:, k], mask_size, MASK_MARGIN_PX)
+            pixels = np.stack([cols, rows], axis=1).astype(np.float64)
+            *_, opacity = surface_jacobians(query, K, world_from_camera, pixels, model.near, model.far,
+                                            coarse=model.coarse, fine=model.fine, box=model.box)
+            masks[k, rows, cols] = opacity.numpy()
+    return surfaces, opacities, masks
+
+
+# The robot mask is rendered this many model pixels around each point: the tracker's window (half-width
+# MASK_WINDOW_PX at the tracking resolution, 1.2 model pixels at poppy's 5x) plus the distance a point may
+# move between frames.
+MASK_MARGIN_PX = 3
+
+
+def _pixels_near(points: np.ndarray, size: tuple[int, int], margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the pixels of a (W, H) image within ``margin`` pixels (a square) of any point (N, 2)."""
+    width, height = size
+    near = np.zeros((height, width), np.uint8)
+    cols = np.clip(np.round(points[:, 0]).astype(int), 0, width - 1)
+    rows = np.clip(np.round(points[:, 1]).astype(int), 0, height - 1)
+    near[rows, cols] = 1
+    near = cv2.dilate(near, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
+    return np.nonzero(near)
 
 
 def keep_robot_points(reference: Reference, model, K, world_from_camera, count: int,
-                      min_opacity: float = 0.5) -> Reference:
+                      min_opacity: float = 0.5, mask_size: tuple[int, int] | None = None) -> Reference:
     """The ``count`` reference points that lie on the robot in the most reference frames, by the
     run's own field, with ``on_robot`` (N, K) recording in which frames they do and
     ``world_points`` (N, K, 3) the field's surface point along each point's ray (3D targets).
@@ -406,8 +439,10 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
     pixels beside the arm along with it: on poppy's square about half of them lie on the table in
     any one frame. Matched from the reference frame such a point stays where it is in the live
     frame, so it reads as arrived whatever the robot does, and the loop advances too early. The
-    field, encoding each reference frame once, says where the robot is along each point's ray."""
-    surfaces, opacities = _render_reference_points(reference, model, K, world_from_camera)
+    field, encoding each reference frame once, says where the robot is along each point's ray.
+    With ``mask_size`` (the run's (W, H)) it also renders the robot's mask around the points of
+    each frame (``masks``), which the tracker weights its windows by (:func:`locate`)."""
+    surfaces, opacities, masks = _render_reference_points(reference, model, K, world_from_camera, mask_size)
     on_robot = opacities >= min_opacity
     frames_on = on_robot.sum(axis=1)
     if not frames_on.any():
@@ -415,7 +450,7 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
                        "is the run trained on this robot and camera?")
     rows = np.argsort(-frames_on, kind="stable")[:count]
     rows = np.sort(rows[frames_on[rows] > 0])
-    return replace(reference.subset(rows), on_robot=on_robot[rows], world_points=surfaces[rows])
+    return replace(reference.subset(rows), on_robot=on_robot[rows], world_points=surfaces[rows], masks=masks)
 
 
 def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Reference:
@@ -455,9 +490,28 @@ def _track_from(reference: Reference, k: int, live_gray: np.ndarray, views: View
     return live, (found.ravel() == 1) & (found_back.ravel() == 1) & inside & (round_trip < fb_px * views.scale)
 
 
+MASK_WINDOW_PX = 6  # half-width of the weighted windows, tracking pixels
+
+
+def _templates(reference: Reference, k: int, views: Views):
+    """Reference frame k's weighted template windows (cached): the field's opacity upsampled to the
+    tracking resolution, weighted 2 opacity - 1 clipped to [0, 1] so that a pixel counts only where
+    the field is more sure of the robot than not (the edge of a link, half table, counts little)."""
+    if k not in reference.templates:
+        opacity = cv2.resize(reference.masks[k], views.track_size, interpolation=cv2.INTER_LINEAR)
+        weights = np.clip(2.0 * opacity - 1.0, 0.0, 1.0)
+        reference.templates[k] = weighted_templates(reference.gray[k], weights, views.to_track(reference.tracks[:, k]),
+                                                    radius=MASK_WINDOW_PX)
+    return reference.templates[k]
+
+
 def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0):
     """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
     from reference frame k and checked by tracking back.
+
+    With the reference's ``masks`` (:func:`keep_robot_points`), each found point is then refined by
+    Lucas-Kanade on its window's robot pixels only (:func:`_templates`): the plain window also holds the
+    table behind a thin link, which stays put and makes it report part of the link's motion.
 
     When fewer than ``RETRY_BELOW`` of them pass, the lost ones are looked for again from frame
     k - 1: just after the loop advances, the robot still stands near the previous frame's pose, and
@@ -470,6 +524,9 @@ def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb
     live_gray = np.ascontiguousarray(live_gray)
     everyone = np.arange(len(reference.tracks))
     positions, ok = _track_from(reference, k, live_gray, views, everyone, fb_px)
+    if reference.masks is not None:  # the found points refined on their robot pixels only
+        found = np.flatnonzero(ok)
+        positions[found], _ = refine(_templates(reference, k, views), live_gray, positions[found], found)
     lost = np.flatnonzero(~ok)
     if k > 0 and ok.mean() < RETRY_BELOW:
         again, found = _track_from(reference, k - 1, live_gray, views, lost, fb_px)
@@ -497,7 +554,9 @@ class LoopResult:
     skipped_reference_steps: int = 0  # moved on from after the task's advance_after commands, not reached
 
 
-TRACKERS = ("lk", "oracle")
+# "lk": pyramidal Lucas-Kanade refined on the robot's pixels (the reference's masks, where it has them);
+# "lk-plain": pyramidal Lucas-Kanade alone; "oracle": the sim's true positions
+TRACKERS = ("lk", "lk-plain", "oracle")
 
 
 @dataclass(frozen=True)
@@ -646,7 +705,7 @@ def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:
 def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
     """3D targets: the reference points lifted to the world with the model's depth of each reference frame
     (:func:`keep_robot_points` lifts the points it keeps as it chooses them)."""
-    reference.world_points, _ = _render_reference_points(reference, model, K, world_from_camera)
+    reference.world_points, *_ = _render_reference_points(reference, model, K, world_from_camera)
 
 
 def model_camera(world: SimWorld, model, dataset_root: Path | None):

@@ -110,7 +110,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
             reference = oracle_reference(make_reference(filmed, task, views, seed=seed, truth=True), filmed, views)
         else:  # twice the points the task wants, the half on the robot in the most frames kept
             reference = make_reference(filmed, task, views, seed=seed, truth=True, points=2 * task.points)
-            reference = keep_robot_points(reference, model, K, pose, task.points)
+            reference = keep_robot_points(reference, model, K, pose, task.points,
+                                          mask_size=size if tracking == "lk" else None)
         if task.targets == "3d" and reference.world_points is None:  # keep_robot_points has lifted its points
             lift_reference(reference, model, K, pose)
     finally:
