@@ -389,33 +389,38 @@ def make_reference(world: SimWorld, task: Task, views: Views, *, spacing_px: int
                      truth=point_truth)
 
 
-def _render_reference_points(reference: Reference, model, K, world_from_camera,
-                             mask_size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _render_reference_points(reference: Reference, model, K, world_from_camera) -> tuple[np.ndarray, np.ndarray]:
     """Each reference frame encoded once and every point's ray rendered: (surface points (N, K, 3)
-    world, opacities (N, K), and with ``mask_size`` (W, H) the opacity of every pixel within
-    MASK_MARGIN_PX of a point (K, H, W), 0 elsewhere)."""
+    world, opacities (N, K))."""
     surfaces = np.zeros(reference.tracks.shape[:2] + (3,))
     opacities = np.zeros(reference.tracks.shape[:2])
-    masks = None if mask_size is None else np.zeros((len(reference.images), mask_size[1], mask_size[0]), np.float32)
     for k, image in enumerate(reference.images):
         encoding = model.encode(image, K, world_from_camera)
-        query = model.field.bind(encoding)
-        surface, *_, opacity = surface_jacobians(query, K, world_from_camera, reference.tracks[:, k], model.near,
-                                                 model.far, coarse=model.coarse, fine=model.fine, box=model.box)
+        surface, *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
+                                                 reference.tracks[:, k], model.near, model.far,
+                                                 coarse=model.coarse, fine=model.fine, box=model.box)
         surfaces[:, k], opacities[:, k] = surface.numpy(), opacity.numpy()
-        if masks is not None:
-            rows, cols = _pixels_near(reference.tracks[:, k], mask_size, MASK_MARGIN_PX)
-            pixels = np.stack([cols, rows], axis=1).astype(np.float64)
-            *_, opacity = surface_jacobians(query, K, world_from_camera, pixels, model.near, model.far,
-                                            coarse=model.coarse, fine=model.fine, box=model.box)
-            masks[k, rows, cols] = opacity.numpy()
-    return surfaces, opacities, masks
+    return surfaces, opacities
 
 
-# The robot mask is rendered this many model pixels around each point: the tracker's window (half-width
-# MASK_WINDOW_PX at the tracking resolution, 1.2 model pixels at poppy's 5x) plus the distance a point may
-# move between frames.
-MASK_MARGIN_PX = 3
+# The robot mask is rendered this many model pixels around each point of a reference frame: the
+# tracker's template window there (half-width MASK_WINDOW_PX tracking pixels, 1.2 model pixels at
+# poppy's 5x) and the model pixels its bilinear upsampling reads.
+MASK_MARGIN_PX = 2
+
+
+def render_masks(reference: Reference, model, K, world_from_camera, size: tuple[int, int]) -> np.ndarray:
+    """(K, H, W) for a (W, H) model resolution: the field's opacity at every pixel within
+    MASK_MARGIN_PX of a reference point in each reference frame, 0 elsewhere."""
+    masks = np.zeros((len(reference.images), size[1], size[0]), np.float32)
+    for k, image in enumerate(reference.images):
+        rows, cols = _pixels_near(reference.tracks[:, k], size, MASK_MARGIN_PX)
+        pixels = np.stack([cols, rows], axis=1).astype(np.float64)
+        *_, opacity = surface_jacobians(model.field.bind(model.encode(image, K, world_from_camera)), K,
+                                        world_from_camera, pixels, model.near, model.far, coarse=model.coarse,
+                                        fine=model.fine, box=model.box)
+        masks[k, rows, cols] = opacity.numpy()
+    return masks
 
 
 def _pixels_near(points: np.ndarray, size: tuple[int, int], margin: int) -> tuple[np.ndarray, np.ndarray]:
@@ -442,7 +447,7 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
     field, encoding each reference frame once, says where the robot is along each point's ray.
     With ``mask_size`` (the run's (W, H)) it also renders the robot's mask around the points of
     each frame (``masks``), which the tracker weights its windows by (:func:`locate`)."""
-    surfaces, opacities, masks = _render_reference_points(reference, model, K, world_from_camera, mask_size)
+    surfaces, opacities = _render_reference_points(reference, model, K, world_from_camera)
     on_robot = opacities >= min_opacity
     frames_on = on_robot.sum(axis=1)
     if not frames_on.any():
@@ -450,7 +455,10 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
                        "is the run trained on this robot and camera?")
     rows = np.argsort(-frames_on, kind="stable")[:count]
     rows = np.sort(rows[frames_on[rows] > 0])
-    return replace(reference.subset(rows), on_robot=on_robot[rows], world_points=surfaces[rows], masks=masks)
+    kept = replace(reference.subset(rows), on_robot=on_robot[rows], world_points=surfaces[rows])
+    if mask_size is not None:  # around the kept points only: a second encoding of each frame costs less
+        kept.masks = render_masks(kept, model, K, world_from_camera, mask_size)
+    return kept
 
 
 def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Reference:
@@ -705,7 +713,7 @@ def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:
 def lift_reference(reference: Reference, model, K, world_from_camera) -> None:
     """3D targets: the reference points lifted to the world with the model's depth of each reference frame
     (:func:`keep_robot_points` lifts the points it keeps as it chooses them)."""
-    reference.world_points, *_ = _render_reference_points(reference, model, K, world_from_camera)
+    reference.world_points, _ = _render_reference_points(reference, model, K, world_from_camera)
 
 
 def model_camera(world: SimWorld, model, dataset_root: Path | None):

@@ -328,6 +328,12 @@ def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
     lifted = replace(kept, world_points=None)  # what lift_reference, which 3D targets no longer need, gives
     lift_reference(lifted, model_of(half_wall), K, POSE)
     np.testing.assert_allclose(lifted.world_points, kept.world_points)
+    # the robot's mask around the kept points of each frame, as the tracker weights its windows by
+    masked = keep_robot_points(reference, model_of(half_wall), K, POSE, count=2, mask_size=(32, 24))
+    assert masked.masks.shape == (3, 24, 32)
+    assert masked.masks[0, 10, 5] > 0.9 and masked.masks[0, 10, 7] > 0.9  # at and beside a point on the wall
+    assert masked.masks[0, 10, 12] == 0 and masked.masks[0, 20, 5] == 0  # beyond the margin: not rendered
+    assert masked.masks[2, 10, 24] < 0.1  # beside point 1's frame-2 position, past the wall's edge
     kept = keep_robot_points(reference, model_of(half_wall), K, POSE, count=4)
     assert len(kept.tracks) == 3  # a point the field never shows on the robot is dropped whatever the count
     with pytest.raises(NjfError, match="none of the reference points"):
