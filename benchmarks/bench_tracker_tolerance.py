@@ -64,7 +64,10 @@ def parse_params(items: list[str]) -> ControlParams:
 def summary(seed: int, result: dict) -> dict:
     return {"seed": seed, "final_marker_error_mm": result["final_marker_error_mm"], "steps": result["steps"],
             "reference_steps_done": result["reference_steps_done"], "reference_steps": result["reference_steps"],
-            "stop_reason": result["stop_reason"], "reached": result["reached"]}
+            "stop_reason": result["stop_reason"], "reached": result["reached"],
+            # at the last frame: what the loop read, what was truly left, the tracker's median error (model px)
+            "final_rms_px": result.get("final_rms_px"), "final_true_rms_px": result.get("final_true_rms_px"),
+            "final_tracking_error_px": result.get("final_tracking_error_px")}
 
 
 def controller_results(entry: dict, controllers: tuple[str, ...]):
