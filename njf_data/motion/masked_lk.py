@@ -9,7 +9,7 @@ model's resolution, upsampled, the same frames read 0.95 of the motion and half 
 
 Translation only, inverse compositional (Baker and Matthews): the template's gradients and its
 weighted 2x2 normal matrix are computed once per template frame (:func:`weighted_templates`) and
-each live frame costs one bilinear resampling of the windows per iteration (:func:`refine`). It
+each live frame costs one bicubic resampling of the windows per iteration (:func:`refine`). It
 refines a start close to the answer, a pixel or two (pyramidal Lucas-Kanade's own estimate): it
 has no pyramid.
 """
@@ -36,7 +36,8 @@ class WeightedTemplates:
 
 
 def _windows(image: np.ndarray, centres: np.ndarray, offsets: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """(N, w, w) bilinear samples of ``image`` around each centre; the border repeated outside."""
+    """(N, w, w) bicubic samples of ``image`` around each centre (bilinear ones pull a subpixel shift towards
+    whole pixels); the border repeated outside."""
     ox, oy = offsets
     n, w = len(centres), ox.shape[0]
     map_x = (centres[:, 0, None, None] + ox[None]).reshape(n * w, w).astype(np.float32)
