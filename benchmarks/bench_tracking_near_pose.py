@@ -36,6 +36,7 @@ from machine import machine  # noqa: E402
 
 from njf_data.dataset import Dataset  # noqa: E402
 from njf_model.closed_loop import SimWorld, Views, keep_robot_points, load_task, locate, make_reference, model_camera  # noqa: E402
+from njf_model.control_eval import DEFAULT_TRACK_SCALE  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
 MOVING_PX = 0.05  # points truly this far from their target count for the share read
@@ -67,19 +68,19 @@ def main() -> None:
     capture = manifest.cameras[0]
     model = TrainedModel.load(args.run) if args.run else None
     size = tuple(model.resolution) if model else tuple(int(v) for v in args.resolution.split("x"))
-    scale = task.track_scale or 2.5
+    scale = task.track_scale or DEFAULT_TRACK_SCALE
     views = Views(size, (round(size[0] * scale), round(size[1] * scale)), model.input_resolution if model else size)
     world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
                               capture.height, "clean", args.seed, reference=True)
     rng = np.random.default_rng(args.seed)
     try:
         last = len(task.commands) - 1
+        # twice the points the task wants, as `njf eval-control` picks them
+        reference = make_reference(world, task, views, seed=args.seed, truth=True, points=2 * task.points)
         if model:
             K, pose = model_camera(world, model, args.dataset)
-            reference = make_reference(world, task, views, seed=args.seed, truth=True, points=2 * task.points)
             weighted = keep_robot_points(reference, model, K, pose, task.points, mask_size=size)
         else:
-            reference = make_reference(world, task, views, seed=args.seed, truth=True, points=2 * task.points)
             clean = world.renderer.render(world.robot.data, world.camera, rgb=False, depth=True, segmentation=True)
             robot = ((clean.segmentation >= 0) & (clean.depth > 0)).astype(np.float32)
             masks = np.zeros((len(task.commands), size[1], size[0]), np.float32)
