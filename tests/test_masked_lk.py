@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from njf_data.motion.masked_lk import refine, weighted_templates
+from njf_data.motion.masked_lk import refine, residuals, weighted_templates
 
 SHIFT = np.array([0.6, -0.35])  # the bar's true motion, pixels
 
@@ -15,10 +15,11 @@ def texture(seed: int, shape=(96, 128), blur: float = 1.5) -> np.ndarray:
     return cv2.GaussianBlur(noise, (0, 0), blur)
 
 
-def bar_scene(shift) -> tuple[np.ndarray, np.ndarray]:
-    """(gray, bar mask): a 12-px-wide textured bar, moved by ``shift``, over a background that stays."""
+def bar_scene(shift, left: int = 58, width: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """(gray, bar mask): a textured bar (columns ``left`` to ``left + width``), moved by ``shift``, over a
+    background that stays."""
     bar, mask = texture(1), np.zeros((96, 128), np.float32)
-    mask[20:76, 58:70] = 1.0
+    mask[20:76, left:left + width] = 1.0
     move = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
     moved_bar = cv2.warpAffine(bar * mask, move, (128, 96), flags=cv2.INTER_CUBIC)
     moved_mask = cv2.warpAffine(mask, move, (128, 96), flags=cv2.INTER_LINEAR)
@@ -60,3 +61,16 @@ def test_a_window_off_the_mask_is_not_refined_and_keeps_its_start() -> None:
     # a subset of the windows: rows index the templates, starts follow the rows
     only, _ = refine(templates, live, start[:1], rows=np.array([0]))
     np.testing.assert_allclose(only, found[:1])
+
+
+def test_the_residual_is_least_where_the_robot_pixels_match() -> None:
+    reference, mask = bar_scene((0.0, 0.0))
+    live, _ = bar_scene(SHIFT)
+    points = np.array([[62.0, 40.0], [64.0, 50.0], [20.0, 40.0]])  # on the bar; on the background only
+    templates = weighted_templates(reference, cv2.erode(mask, np.ones((5, 5), np.uint8)), points, radius=6)
+    at_truth = residuals(templates, live, points + SHIFT)
+    # where the bar truly is its pixels match; where it was the background shows through instead
+    assert np.all(at_truth[:2] < 0.2 * residuals(templates, live, points + SHIFT + [3.0, 0.0])[:2])
+    assert np.all(at_truth[:2] < 0.5 * residuals(templates, live, points)[:2])
+    assert np.isinf(at_truth[2])  # no robot pixel in the window: no match to judge
+    np.testing.assert_allclose(residuals(templates, live, points[:1] + SHIFT, rows=np.array([0])), at_truth[:1])

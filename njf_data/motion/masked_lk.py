@@ -30,6 +30,7 @@ class WeightedTemplates:
     values: np.ndarray       # (N, w, w) template intensities
     weighted_grad_x: np.ndarray  # (N, w, w) the template's gradient times each pixel's weight in [0, 1]
     weighted_grad_y: np.ndarray  # (N, w, w)
+    weights: np.ndarray      # (N, w, w) each pixel's weight in [0, 1]
     inverse_normal: np.ndarray  # (N, 2, 2) inverse of the weighted Gauss-Newton matrix
     usable: np.ndarray       # (N,) bool: enough weight and gradient in the window to solve for a shift
     offsets: tuple[np.ndarray, np.ndarray]  # (w, w) x and y offsets of a window's pixels
@@ -65,7 +66,7 @@ def weighted_templates(gray: np.ndarray, weights: np.ndarray, centres: np.ndarra
     # a window with (nearly) no texture in one direction cannot say where it moved along it
     usable = (w.mean(axis=(1, 2)) >= min_weight) & (np.linalg.det(normal) > 1e-6)
     inverse = np.linalg.inv(np.where(usable[:, None, None], normal, np.eye(2)))
-    return WeightedTemplates(centres, values, w * gx, w * gy, inverse, usable, offsets)
+    return WeightedTemplates(centres, values, w * gx, w * gy, w, inverse, usable, offsets)
 
 
 def refine(templates: WeightedTemplates, live_gray: np.ndarray, start: np.ndarray, rows: np.ndarray | None = None,
@@ -96,3 +97,17 @@ def refine(templates: WeightedTemplates, live_gray: np.ndarray, start: np.ndarra
     radius = float(templates.offsets[0].max())
     converged = settled & (np.linalg.norm(position - start, axis=1) <= radius)
     return np.where(converged[:, None], position, start), converged
+
+
+def residuals(templates: WeightedTemplates, live_gray: np.ndarray, positions: np.ndarray,
+              rows: np.ndarray | None = None) -> np.ndarray:
+    """(R,) weighted RMS intensity difference between the template windows ``rows`` (default all) and
+    ``live_gray`` at ``positions`` (R, 2): how well each window matches there, counting its robot
+    pixels only. Infinite for a window with no weight."""
+    rows = np.arange(len(templates.centres)) if rows is None else np.asarray(rows)
+    live = np.ascontiguousarray(live_gray, dtype=np.float32)
+    difference = _windows(live, np.asarray(positions, np.float64), templates.offsets) - templates.values[rows]
+    weights = templates.weights[rows]
+    total = weights.sum((1, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(total > 0, np.sqrt((weights * difference ** 2).sum((1, 2)) / total), np.inf)
