@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from njf_data.commands import denormalize  # noqa: E402
 from njf_data.errors import NjfError  # noqa: E402
 from njf_data.motion.flow import dis_estimator, gray  # noqa: E402
-from njf_data.motion.masked_lk import refine, weighted_templates  # noqa: E402
+from njf_data.motion.masked_lk import refine, residuals, weighted_templates  # noqa: E402
 from njf_data.motion.tracking import TrackParams, track_points  # noqa: E402
 from njf_data.shards.resample import resize_rgb, scale_intrinsics  # noqa: E402
 from njf_data.sim import Markers, SimRenderer, SimRobot, load_scene, make_rig  # noqa: E402
@@ -513,7 +513,35 @@ def _templates(reference: Reference, k: int, views: Views):
     return reference.templates[k]
 
 
-def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0):
+CARRY_PRIOR = True  # locate refines from the previous frame's positions too
+PRIOR_ACCEPT = 1.5  # a point lost by Lucas-Kanade is taken from its prior when it matches this well (locate)
+
+
+def _start_from_prior(templates, live_gray: np.ndarray, positions: np.ndarray, ok: np.ndarray,
+                      prior: np.ndarray, prior_ok: np.ndarray) -> None:
+    """Refine each point from where the loop found it on the previous frame (``prior``, tracking px,
+    ``prior_ok``) as well, and keep whichever start ends on the better match of its robot pixels
+    (masked_lk.residuals); in place. A point Lucas-Kanade lost is taken from its prior when its
+    match is no worse than PRIOR_ACCEPT times the median of the found points'."""
+    rows = np.flatnonzero(prior_ok & templates.usable)
+    if rows.size == 0:
+        return
+    refined, converged = refine(templates, live_gray, prior[rows], rows)
+    rows, refined = rows[converged], refined[converged]
+    from_prior = residuals(templates, live_gray, refined, rows)
+    found = np.flatnonzero(ok & templates.usable)
+    if found.size == 0:
+        return
+    from_tracker = residuals(templates, live_gray, positions[found], found)
+    current = np.full(len(positions), np.inf)
+    current[found] = from_tracker
+    accept = PRIOR_ACCEPT * np.median(from_tracker)
+    better = np.where(ok[rows], from_prior < current[rows], from_prior <= accept)
+    positions[rows[better]], ok[rows[better]] = refined[better], True
+
+
+def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0,
+           prior: tuple[np.ndarray, np.ndarray] | None = None):
     """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
     from reference frame k and checked by tracking back.
 
@@ -534,7 +562,10 @@ def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb
     positions, ok = _track_from(reference, k, live_gray, views, everyone, fb_px)
     if reference.masks is not None:  # the found points refined on their robot pixels only
         found = np.flatnonzero(ok)
-        positions[found], _ = refine(_templates(reference, k, views), live_gray, positions[found], found)
+        templates = _templates(reference, k, views)
+        positions[found], _ = refine(templates, live_gray, positions[found], found)
+        if prior is not None:
+            _start_from_prior(templates, live_gray, positions, ok, views.to_track(prior[0]), prior[1])
     lost = np.flatnonzero(~ok)
     if k > 0 and ok.mean() < RETRY_BELOW:
         again, found = _track_from(reference, k - 1, live_gray, views, lost, fb_px)
@@ -612,13 +643,16 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     advanced = 0  # reference steps advanced on the current frame
     held = 0  # commands sent towards the current reference step
     lowest, since_lowest = np.inf, 0  # at the last reference step: its lowest RMS, and commands since
+    prior = None  # where the tracker found the points on the previous frame
     while True:
         step, rgb = result.steps, world.frame()
         # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
         truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
-        points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views)
+        points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views,
+                                                                   prior=prior if CARRY_PRIOR else None)
+        prior = (points, visible)
         # the points that could be seen: those the field shows on the robot in this reference frame
         on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
         if on_robot is not None:

@@ -384,6 +384,55 @@ def test_the_tracker_weights_its_windows_by_the_references_robot_mask() -> None:
     assert np.median(weighted_error) < 0.015  # model pixels: 0.06 tracking pixels (plain: 0.24)
 
 
+def _bar_reference(views, frame, bar, track_points):
+    from njf_model.closed_loop import Reference
+
+    import cv2
+
+    mask = cv2.resize(bar, views.model_size, interpolation=cv2.INTER_AREA)[None]  # the field's, (K, H, W)
+    return Reference(gray=frame.astype(np.uint8)[None], images=np.zeros((1, 24, 32, 3)),
+                     tracks=views.to_model(track_points)[:, None], markers=np.zeros((1, 1, 3)),
+                     joints=np.zeros((1, 1)), commands=np.zeros((1, 1)), masks=mask)
+
+
+def test_the_tracker_holds_a_thin_link_from_where_it_found_it_on_the_previous_frame() -> None:
+    from njf_model.closed_loop import Views, locate
+    from tests.test_masked_lk import bar_scene
+
+    views = Views((32, 24), (128, 96))
+    shift = np.array([6.0, 3.0])  # tracking pixels: more than the 5-px bar's width
+    frame, bar = bar_scene((0.0, 0.0), left=60, width=5)
+    live, _ = bar_scene(shift, left=60, width=5)
+    points = np.array([[x, y] for x in (61.0, 62.0, 63.0) for y in (30.0, 40.0, 50.0, 60.0)])
+    reference = _bar_reference(views, frame, bar, points)
+    truth = views.to_model(points + shift)
+    # the premise: the plain window is mostly background, and pyramidal Lucas-Kanade stays on it
+    alone, seen = locate(reference, 0, live.astype(np.uint8), views)
+    assert seen.all() and np.median(np.linalg.norm(alone - truth, axis=1)) > 1.0
+    # from the previous frame's positions (a tenth of a model pixel off) the window's robot pixels match
+    prior = (truth + 0.1, np.ones(len(points), bool))
+    held, seen = locate(reference, 0, live.astype(np.uint8), views, prior=prior)
+    assert seen.all()
+    np.testing.assert_allclose(held, truth, atol=0.01)
+
+
+def test_a_wrong_prior_does_not_move_a_point_the_tracker_found() -> None:
+    from njf_model.closed_loop import Views, locate
+    from tests.test_masked_lk import SHIFT, bar_scene
+
+    views = Views((32, 24), (128, 96))
+    frame, bar = bar_scene((0.0, 0.0), left=56)
+    live, _ = bar_scene(SHIFT, left=56)
+    points = np.array([[x, y] for x in (60.0, 62.0, 64.0) for y in (30.0, 40.0, 50.0, 60.0)])
+    reference = _bar_reference(views, frame, bar, points)
+    found, _ = locate(reference, 0, live.astype(np.uint8), views)
+    for offset in ([3.0, 0.0], [-3.0, 2.0]):  # tracking pixels
+        prior = (views.to_model(points + SHIFT + offset), np.ones(len(points), bool))
+        with_prior, seen = locate(reference, 0, live.astype(np.uint8), views, prior=prior)
+        assert seen.all()
+        np.testing.assert_allclose(with_prior, found, atol=1e-3)
+
+
 # --- the closed loop with a tiny trained finger run ---------------------------------------------
 
 @pytest.fixture(scope="module")
