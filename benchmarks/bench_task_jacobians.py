@@ -9,6 +9,13 @@ are placed where they truly are; the model encodes the control camera's frame an
 points' true positions under ±epsilon per channel. Prints, per step and channel, the cosine
 between the two (over the points the model sees) and the ratio of their sizes, as JSON naming
 the machine. Evaluation only: a diagnosis of where the learnt Jacobian misleads the controller.
+
+Per step also the command directions ordered by how much the points' image moves per millimetre
+the markers move (``directions``, weakest first): the generalised eigenvectors of the sim's point
+Jacobian against its marker Jacobian, each scaled to move the markers 1 mm RMS, with the points'
+true RMS image motion along it (model px), the model's, and the cosine between the two motions.
+Along the weakest direction a loop that reads its points to within e px RMS can leave the markers
+e / px_rms_per_mm mm from the target (docs/control.md, "What one camera can see").
 """
 
 from __future__ import annotations
@@ -29,6 +36,27 @@ from njf_data.sim import SimRobot  # noqa: E402
 from njf_model.closed_loop import SimWorld, Views, load_task, make_reference, model_camera, oracle_reference  # noqa: E402
 from njf_model.control import projection_jacobians, surface_jacobians  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
+
+
+def directions(true: np.ndarray, markers: np.ndarray, learnt: np.ndarray) -> list[dict]:
+    """The command directions from the least to the most visible per millimetre (module docstring), from
+    the sim's point Jacobian ``true`` (2S, n) px per unit, its marker Jacobian ``markers`` (3M, n) mm per
+    unit and the model's point Jacobian ``learnt`` (2S, n)."""
+    points, count = len(true) // 2, len(markers) // 3
+    image = true.T @ true / points      # du^T image du: mean squared image motion of a point, px^2
+    marker = markers.T @ markers / count  # du^T marker du: mean squared marker motion, mm^2
+    # generalised symmetric eigenproblem image v = w marker v, through marker's Cholesky factor
+    inverse = np.linalg.inv(np.linalg.cholesky(marker))
+    values, vectors = np.linalg.eigh(inverse @ image @ inverse.T)
+    rows = []
+    for value, v in zip(values, (inverse.T @ vectors).T):  # each v moves the markers 1 mm RMS
+        seen, predicted = true @ v, learnt @ v
+        norms = np.linalg.norm(seen) * np.linalg.norm(predicted)
+        rows.append({"px_rms_per_mm": float(np.sqrt(max(value, 0.0))),
+                     "model_px_rms_per_mm": float(np.linalg.norm(predicted) / np.sqrt(points)),
+                     "model_cosine": float(seen @ predicted / norms) if norms > 0 else None,
+                     "command_per_mm": v.tolist()})
+    return rows
 
 
 def main() -> None:
@@ -72,7 +100,7 @@ def main() -> None:
                                                     model.far, coarse=model.coarse, fine=model.fine, box=model.box)
         learnt = projection_jacobians(surface, J3, K_t, pose_t).numpy().astype(np.float64)
         used = seen & (opacity.numpy() >= 0.5)
-        channels = []
+        channels, true_columns, marker_columns = [], [], []
         for c in range(len(u)):
             moved = []
             for sign in (1.0, -1.0):
@@ -80,8 +108,10 @@ def main() -> None:
                 v[c] = np.clip(v[c] + sign * args.epsilon, -1.0, 1.0)
                 world.send(v)
                 world.robot.settle(max_time=3.0)
-                moved.append((true_positions()[0], v[c]))
+                moved.append((true_positions()[0], v[c], world.markers.positions(world.robot) * 1e3))
             true = (moved[0][0] - moved[1][0]) / (moved[0][1] - moved[1][1])  # (N, 2) px per unit
+            true_columns.append(true[used].ravel())
+            marker_columns.append(((moved[0][2] - moved[1][2]) / (moved[0][1] - moved[1][1])).ravel())  # mm per unit
             a, b = learnt[used, :, c].ravel(), true[used].ravel()
             norm_a, norm_b = np.linalg.norm(a), np.linalg.norm(b)
             channels.append({"channel": manifest.robot.commands[c].name,
@@ -90,7 +120,9 @@ def main() -> None:
                              "true_px_per_unit": float(norm_b / np.sqrt(max(used.sum(), 1)))})
         world.send(u)
         world.robot.settle(max_time=3.0)
-        rows.append({"reference_step": k, "points": int(used.sum()), "channels": channels})
+        rows.append({"reference_step": k, "points": int(used.sum()), "channels": channels,
+                     "directions": directions(np.stack(true_columns, 1), np.stack(marker_columns, 1),
+                                              learnt[used].reshape(-1, len(u)))})
     world.close()
     print(json.dumps({"benchmark": "task_jacobians", "machine": machine(),
                       "command": "python benchmarks/bench_task_jacobians.py " + " ".join(sys.argv[1:]),
