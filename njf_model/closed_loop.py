@@ -548,6 +548,10 @@ def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb
     With the reference's ``masks`` (:func:`keep_robot_points`), each found point is then refined by
     Lucas-Kanade on its window's robot pixels only (:func:`_templates`): the plain window also holds the
     table behind a thin link, which stays put and makes it report part of the link's motion.
+    With ``prior`` (positions (N, 2) model px, found (N,)), where the loop found the points on the
+    previous frame, each is refined from there as well and the start whose robot pixels match
+    better is kept (:func:`_start_from_prior`): pyramidal Lucas-Kanade's coarse levels see mostly
+    table around a thin link and can settle on it, pixels from the link.
 
     When fewer than ``RETRY_BELOW`` of them pass, the lost ones are looked for again from frame
     k - 1: just after the loop advances, the robot still stands near the previous frame's pose, and
