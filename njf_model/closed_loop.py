@@ -513,7 +513,9 @@ def _templates(reference: Reference, k: int, views: Views):
     return reference.templates[k]
 
 
-CARRY_PRIOR = True  # locate refines from the previous frame's positions too
+# Off: the loop measured worse with it on the fresh seed-4 run (MIT seeds 0-2 3.9, 12.8, 9.6 mm against
+# 0.8, 4.3, 0.9; docs/control-history.md, forty-first session); locate(prior=...) keeps it for trials.
+CARRY_PRIOR = False
 PRIOR_ACCEPT = 1.5  # a point lost by Lucas-Kanade is taken from its prior when it matches this well (locate)
 
 
