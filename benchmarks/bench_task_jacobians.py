@@ -15,7 +15,8 @@ the markers move (``directions``, weakest first): the generalised eigenvectors o
 Jacobian against its marker Jacobian, each scaled to move the markers 1 mm RMS, with the points'
 true RMS image motion along it (model px), the model's, and the cosine between the two motions.
 Along the weakest direction a loop that reads its points to within e px RMS can leave the markers
-e / px_rms_per_mm mm from the target (docs/control.md, "What one camera can see").
+e / px_rms_per_mm mm from the target (docs/control-history.md, "The previous frame's positions, and what
+one camera can see").
 """
 
 from __future__ import annotations
