@@ -526,14 +526,12 @@ def _start_from_prior(templates, live_gray: np.ndarray, positions: np.ndarray, o
     (masked_lk.residuals); in place. A point Lucas-Kanade lost is taken from its prior when its
     match is no worse than PRIOR_ACCEPT times the median of the found points'."""
     rows = np.flatnonzero(prior_ok & templates.usable)
-    if rows.size == 0:
+    found = np.flatnonzero(ok & templates.usable)
+    if rows.size == 0 or found.size == 0:  # nothing to refine, or no found match to judge against
         return
     refined, converged = refine(templates, live_gray, prior[rows], rows)
     rows, refined = rows[converged], refined[converged]
     from_prior = residuals(templates, live_gray, refined, rows)
-    found = np.flatnonzero(ok & templates.usable)
-    if found.size == 0:
-        return
     from_tracker = residuals(templates, live_gray, positions[found], found)
     current = np.full(len(positions), np.inf)
     current[found] = from_tracker

@@ -360,39 +360,36 @@ def test_points_lost_from_the_target_frame_are_found_from_the_frame_before() -> 
     np.testing.assert_allclose(positions - tracks[:, 0], np.tile([[0.5, 0.25]], (len(tracks), 1)), atol=0.05)
 
 
-def test_the_tracker_weights_its_windows_by_the_references_robot_mask() -> None:
+def _bar_reference(views, frame, bar, track_points):
+    """A one-frame reference of the bar scene (tests/test_masked_lk.py) with the bar's mask at the model's
+    resolution, as the field renders it."""
     import cv2
 
-    from njf_model.closed_loop import Reference, Views, locate
+    from njf_model.closed_loop import Reference
+
+    mask = cv2.resize(bar, views.model_size, interpolation=cv2.INTER_AREA)[None]  # the field's, (K, H, W)
+    return Reference(gray=frame.astype(np.uint8)[None], images=np.zeros((1, 24, 32, 3)),
+                     tracks=views.to_model(track_points)[:, None], markers=np.zeros((1, 1, 3)),
+                     joints=np.zeros((1, 1)), commands=np.zeros((1, 1)), masks=mask)
+
+
+def test_the_tracker_weights_its_windows_by_the_references_robot_mask() -> None:
+    from njf_model.closed_loop import Views, locate
     from tests.test_masked_lk import SHIFT, bar_scene
 
     views = Views((32, 24), (128, 96))  # tracking at 4x: the bar is 3 model pixels wide
     frame, bar = bar_scene((0.0, 0.0))
     live, _ = bar_scene(SHIFT)
     track_points = np.array([[x, y] for x in (59.0, 60.0, 67.0, 68.0) for y in (30.0, 40.0, 50.0, 60.0)])
-    tracks = views.to_model(track_points)[:, None]  # (N, K=1, 2) model pixels
-    mask = cv2.resize(bar, (32, 24), interpolation=cv2.INTER_AREA)[None]  # what the field renders, (K, H, W)
-    reference = Reference(gray=frame.astype(np.uint8)[None], images=np.zeros((1, 24, 32, 3)), tracks=tracks,
-                          markers=np.zeros((1, 1, 3)), joints=np.zeros((1, 1)), commands=np.zeros((1, 1)))
-    truth = tracks[:, 0] + SHIFT / views.scale
-    plain, seen = locate(reference, 0, live.astype(np.uint8), views)
-    weighted, seen_weighted = locate(replace(reference, masks=mask), 0, live.astype(np.uint8), views)
+    reference = _bar_reference(views, frame, bar, track_points)
+    truth = reference.tracks[:, 0] + SHIFT / views.scale
+    plain, seen = locate(replace(reference, masks=None), 0, live.astype(np.uint8), views)
+    weighted, seen_weighted = locate(reference, 0, live.astype(np.uint8), views)
     assert seen.all() and seen_weighted.all()
     plain_error = np.linalg.norm(plain - truth, axis=1)
     weighted_error = np.linalg.norm(weighted - truth, axis=1)
     assert np.median(weighted_error) < 0.5 * np.median(plain_error)
     assert np.median(weighted_error) < 0.015  # model pixels: 0.06 tracking pixels (plain: 0.24)
-
-
-def _bar_reference(views, frame, bar, track_points):
-    from njf_model.closed_loop import Reference
-
-    import cv2
-
-    mask = cv2.resize(bar, views.model_size, interpolation=cv2.INTER_AREA)[None]  # the field's, (K, H, W)
-    return Reference(gray=frame.astype(np.uint8)[None], images=np.zeros((1, 24, 32, 3)),
-                     tracks=views.to_model(track_points)[:, None], markers=np.zeros((1, 1, 3)),
-                     joints=np.zeros((1, 1)), commands=np.zeros((1, 1)), masks=mask)
 
 
 def test_the_tracker_holds_a_thin_link_from_where_it_found_it_on_the_previous_frame() -> None:
