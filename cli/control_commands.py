@@ -102,11 +102,22 @@ def _table(document: dict) -> Table:
                 continue
             joints, tips = r["final_joint_error_deg"], r.get("final_fingertip_error_mm")
             table.add_row(scenario, name, f"{r['final_marker_error_mm']:.2f}", f"{r['final_tip_error_mm']:.2f}",
-                          "-" if tips is None else f"{tips:.2f}", "-" if joints is None else f"{joints:.2f}",
+                          "-" if tips is None else f"{tips:.2f}", _joints(joints, r.get("final_joint_errors_deg")),
                           f"{r.get('final_command_error', float('nan')):.3f}", str(r["steps"]), r["stop_reason"],
                           f"{r['reference_steps_done']}/{r['reference_steps']}", _rms(r),
                           "-" if r["loop_hz"] is None else f"{r['loop_hz']:.1f}")
     return table
+
+
+def _joints(mean: float | None, per_joint: dict | None) -> str:
+    """The mean joint error and, in brackets, the worst joint's: one joint far off (a hand turned the other
+    way) hides in the mean."""
+    if mean is None:
+        return "-"
+    if not per_joint:
+        return f"{mean:.2f}"
+    worst = max(per_joint, key=per_joint.get)
+    return f"{mean:.2f} ({worst} {per_joint[worst]:.1f})"
 
 
 def _rms(r: dict) -> str:

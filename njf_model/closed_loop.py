@@ -670,7 +670,8 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         markers = world.markers.positions(world.robot)
         result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),
                              "marker_error_mm": _marker_error_mm(markers, reference.markers[k]),
-                             "goal_error_mm": _marker_error_mm(markers, reference.markers[-1])}
+                             "goal_error_mm": _marker_error_mm(markers, reference.markers[-1]),
+                             "max_joint_error_deg": _max_joint_error_deg(world, reference.joints[k])}
                             | _against_truth(reference, k, truth, points, visible))
         if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
             result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
@@ -746,6 +747,13 @@ def _against_truth(reference: Reference, k: int, located: tuple | None, points: 
 
 def _marker_error_mm(markers: np.ndarray, reference: np.ndarray) -> float:
     return float(np.linalg.norm(markers - reference, axis=1).mean() * 1e3)
+
+
+def _max_joint_error_deg(world: SimWorld, reference_joints: np.ndarray) -> float | None:
+    """The largest |q - q_ref| over the hinge channels (degrees; None without hinges): a loop can end
+    near its target's markers with one joint far off, a hand turned the other way."""
+    error = np.abs(world.robot.joint_positions() - reference_joints)[world.hinge]
+    return float(np.degrees(error.max())) if error.size else None
 
 
 def lift_reference(reference: Reference, model, K, world_from_camera) -> None:

@@ -37,10 +37,12 @@ def _summary(result, reference, world) -> dict:
     errors = np.linalg.norm(result.final_markers - reference.markers[-1], axis=1) * 1e3
     tip = world.markers.names.index("tip") if "tip" in world.markers.names else -1
     joint_error = np.abs(result.final_joints - reference.joints[-1])[world.hinge]
+    hinges = [channel.name for channel, hinge in zip(world.scene.channels, world.hinge) if hinge]
     command_error = np.abs(result.final_command - reference.commands[-1])  # normalised units (Table 1d)
     rate = result.timings_ms.get("total")
     return {"final_marker_error_mm": float(errors.mean()), "final_tip_error_mm": float(errors[tip]),
             "final_joint_error_deg": float(np.degrees(joint_error).mean()) if joint_error.size else None,
+            "final_joint_errors_deg": dict(zip(hinges, np.degrees(joint_error).tolist())),
             "final_fingertip_error_mm": float(errors[world.fingertips].mean()) if world.fingertips.size else None,
             "final_command_error": float(command_error.mean()),
             "per_step_marker_error_mm": result.per_step_marker_error_mm,
@@ -51,7 +53,8 @@ def _summary(result, reference, world) -> dict:
             "corrected_steps": result.corrected_steps, "skipped_reference_steps": result.skipped_reference_steps,
             "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
             "distance_to_goal": [{k: t[k] for k in ("step", "reference_step", "rms_px", "marker_error_mm",
-                                                    "goal_error_mm", "tracking_error_px", "true_rms_px") if k in t}
+                                                    "goal_error_mm", "max_joint_error_deg", "tracking_error_px",
+                                                    "true_rms_px") if k in t}
                                  for t in result.trace]} | _tracking_summary(result.trace)
 
 

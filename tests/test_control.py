@@ -440,6 +440,9 @@ def finger_run(tmp_path_factory) -> tuple[Path, Path]:
     return root, run
 
 
+FINGER_HINGES = ["knuckle", "middle"]  # the bundled finger's channels, both hinges
+
+
 def write_task(folder: Path, **changes) -> Path:
     task = {"name": "reach", "robot": "finger", "camera": "cam02", "targets": "2d", "advance_px": 0.3,
             "final_px": 0.15, "max_steps": 8, "points": 40, "interpolate": 2, "track_scale": 4,
@@ -463,6 +466,12 @@ def test_closed_loop_on_the_finger_reduces_the_distance_to_goal(finger_run, tmp_
     # true distance to the first targets is small (a convention slip in lifting would make it large).
     first = njf_run["distance_to_goal"][0]
     assert first["true_rms_px"] < 0.5 and njf_run["tracking_error_px"] >= 0
+    # ... and each of its joints where the reference's first frame has it; the per-joint errors at the
+    # end name the finger's hinges and average to the reported mean
+    assert first["max_joint_error_deg"] < 2.0, first
+    per_joint = njf_run["final_joint_errors_deg"]
+    assert sorted(per_joint) == FINGER_HINGES
+    assert np.mean(list(per_joint.values())) == pytest.approx(njf_run["final_joint_error_deg"])
     paths = write_pictures(document, pictures, tmp_path / "out")
     assert json.loads(paths["metrics"].read_text())["task"] == "reach"
     assert paths["plot_clean"].stat().st_size > 0 and paths["sheet_clean"].stat().st_size > 0
