@@ -1,7 +1,7 @@
 """The loop's tracker near a task's last pose, with and without its weighted refinement, against the sim's truth.
 
     python benchmarks/bench_tracking_near_pose.py DATASET --task NAME [--run RUN] [--sigmas 0.003,0.01,0.03,0.1]
-        [--trials 6] [--seed 0]
+        [--trials 6] [--seed 0] [--steps last|every:N|K,K,...]
 
 Where the loop spends most of its commands, at the last reference step a fraction of a pixel from the
 target, what the tracker reads decides where the loop stops. The task's reference video is filmed
@@ -14,9 +14,14 @@ distance to the targets, the RMS the tracker reads (what the loop's threshold co
 median error against the truth, and the median share of the true motion read (points moving more
 than 0.05 px; 1 is exact, 0 reads no motion). Model pixels throughout.
 
+``--steps`` moves the test along the path: each chosen reference step in turn is the pose the robot
+is sent near and the frame tracked from (``every:N``, every Nth step from the first; or a list
+of steps), which measures the tracker while the loop is on its way, a pixel or more behind its
+target, where it spends most of its commands before the last step.
+
 The robot mask that weights the windows: with ``--run``, the run's field's (as the loop renders it,
 `closed_loop.keep_robot_points`, over the run's kept points); without, the sim's segmentation of the
-last reference frame averaged down to the model's resolution, standing in for a field's. Prints
+reference frame averaged down to the model's resolution, standing in for a field's. Prints
 JSON naming the machine; evaluation only.
 """
 
@@ -52,6 +57,33 @@ def score(found, seen, truth, targets) -> dict:
             "share_read_median": float(np.median(share)) if share.size else None, "points": int(seen.sum())}
 
 
+def reference_steps(text: str, count: int) -> list[int]:
+    """The reference steps ``--steps`` names, of ``count``."""
+    if text == "last":
+        return [count - 1]
+    if text.startswith("every:"):
+        return list(range(0, count, max(1, int(text.split(":", 1)[1]))))
+    steps = [int(v) for v in text.split(",")]
+    if not all(0 <= k < count for k in steps):
+        raise SystemExit(f"--steps {text}: the task has reference steps 0-{count - 1}")
+    return steps
+
+
+def film_masks(world: SimWorld, size: tuple[int, int], masks: list):
+    """Wrap ``world.frame`` so that each frame filmed also appends the sim's robot mask, averaged down to
+    ``size`` (W, H), to ``masks``; returns the original method to put back."""
+    frame = world.frame
+
+    def filming():
+        clean = world.renderer.render(world.robot.data, world.camera, rgb=False, depth=True, segmentation=True)
+        robot = ((clean.segmentation >= 0) & (clean.depth > 0)).astype(np.float32)
+        masks.append(cv2.resize(robot, size, interpolation=cv2.INTER_AREA))
+        return frame()
+
+    world.frame = filming
+    return frame
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path, help="A sim dataset (its rig and robot).")
@@ -61,6 +93,7 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resolution", default="128x96", help="The model's resolution without --run.")
+    parser.add_argument("--steps", default="last", help="Reference steps to test at: last, every:N or K,K,...")
     args = parser.parse_args()
 
     manifest = Dataset.open(args.dataset).manifest
@@ -74,30 +107,29 @@ def main() -> None:
                               capture.height, "clean", args.seed, reference=True)
     rng = np.random.default_rng(args.seed)
     try:
-        last = len(task.commands) - 1
+        steps = reference_steps(args.steps, len(task.commands))
+        masks = []
+        frame = film_masks(world, size, masks) if not model else world.frame
         # twice the points the task wants, as `njf eval-control` picks them
         reference = make_reference(world, task, views, seed=args.seed, truth=True, points=2 * task.points)
+        world.frame = frame
         if model:
             K, pose = model_camera(world, model, args.dataset)
             weighted = keep_robot_points(reference, model, K, pose, task.points, mask_size=size)
         else:
-            clean = world.renderer.render(world.robot.data, world.camera, rgb=False, depth=True, segmentation=True)
-            robot = ((clean.segmentation >= 0) & (clean.depth > 0)).astype(np.float32)
-            masks = np.zeros((len(task.commands), size[1], size[0]), np.float32)
-            masks[last] = cv2.resize(robot, size, interpolation=cv2.INTER_AREA)
-            weighted = replace(reference, masks=masks)
+            weighted = replace(reference, masks=np.stack(masks))
         plain = replace(weighted, masks=None)
-        targets = weighted.tracks[:, last]
         rows = []
         for sigma in (float(s) for s in args.sigmas.split(",")):
             scores = {"plain": [], "weighted": []}
-            for _ in range(args.trials):
-                world.send(np.clip(task.commands[last] + rng.normal(0, sigma, len(world.low)), -1, 1))
-                truth, seen = weighted.truth.locate(last, world, size)
-                live = views.track_gray(world.frame())
-                for name, ref in (("plain", plain), ("weighted", weighted)):
-                    found, tracked = locate(ref, last, live, views)
-                    scores[name].append(score(found, seen & tracked, truth, targets))
+            for k in steps:
+                for _ in range(args.trials):
+                    world.send(np.clip(task.commands[k] + rng.normal(0, sigma, len(world.low)), -1, 1))
+                    truth, seen = weighted.truth.locate(k, world, size)
+                    live = views.track_gray(world.frame())
+                    for name, ref in (("plain", plain), ("weighted", weighted)):
+                        found, tracked = locate(ref, k, live, views)
+                        scores[name].append(score(found, seen & tracked, truth, weighted.tracks[:, k]))
             row = {"sigma": sigma}
             for name, trials in scores.items():
                 row[name] = {key: float(np.mean([t[key] for t in trials if t[key] is not None]))
@@ -112,7 +144,8 @@ def main() -> None:
                       "run": str(args.run) if args.run else None,
                       "mask": "the run's field" if args.run else "the sim's segmentation at the model's resolution",
                       "resolution": list(size), "track_resolution": list(views.track_size),
-                      "reference_points": len(weighted.tracks), "trials": args.trials, "rows": rows}, indent=1))
+                      "reference_points": len(weighted.tracks), "reference_steps": steps, "trials": args.trials,
+                      "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":
