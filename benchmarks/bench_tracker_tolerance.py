@@ -67,7 +67,9 @@ def summary(seed: int, result: dict) -> dict:
             "stop_reason": result["stop_reason"], "reached": result["reached"],
             # at the last frame: what the loop read, what was truly left, the tracker's median error (model px)
             "final_rms_px": result.get("final_rms_px"), "final_true_rms_px": result.get("final_true_rms_px"),
-            "final_tracking_error_px": result.get("final_tracking_error_px")}
+            "final_tracking_error_px": result.get("final_tracking_error_px"),
+            # per hinge, degrees: a loop ending off with one joint far out (the hand turned) reads apart from a spread one
+            "final_joint_errors_deg": result.get("final_joint_errors_deg")}
 
 
 def controller_results(entry: dict, controllers: tuple[str, ...]):
