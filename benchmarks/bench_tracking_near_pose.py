@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import contextmanager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 
@@ -69,9 +70,10 @@ def reference_steps(text: str, count: int) -> list[int]:
     return steps
 
 
-def film_masks(world: SimWorld, size: tuple[int, int], masks: list):
-    """Wrap ``world.frame`` so that each frame filmed also appends the sim's robot mask, averaged down to
-    ``size`` (W, H), to ``masks``; returns the original method to put back."""
+@contextmanager
+def filming_masks(world: SimWorld, size: tuple[int, int], masks: list):
+    """While inside, each frame ``world`` films also appends the sim's robot mask, averaged down to
+    ``size`` (W, H), to ``masks``."""
     frame = world.frame
 
     def filming():
@@ -81,7 +83,10 @@ def film_masks(world: SimWorld, size: tuple[int, int], masks: list):
         return frame()
 
     world.frame = filming
-    return frame
+    try:
+        yield
+    finally:
+        world.frame = frame
 
 
 def main() -> None:
@@ -108,11 +113,10 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     try:
         steps = reference_steps(args.steps, len(task.commands))
-        masks = []
-        frame = film_masks(world, size, masks) if not model else world.frame
-        # twice the points the task wants, as `njf eval-control` picks them
-        reference = make_reference(world, task, views, seed=args.seed, truth=True, points=2 * task.points)
-        world.frame = frame
+        masks = []  # the sim's, filmed with the reference when there is no run's field to render them
+        with filming_masks(world, size, masks) if model is None else nullcontext():
+            # twice the points the task wants, as `njf eval-control` picks them
+            reference = make_reference(world, task, views, seed=args.seed, truth=True, points=2 * task.points)
         if model:
             K, pose = model_camera(world, model, args.dataset)
             weighted = keep_robot_points(reference, model, K, pose, task.points, mask_size=size)
