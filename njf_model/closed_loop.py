@@ -647,16 +647,15 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     advanced = 0  # reference steps advanced on the current frame
     held = 0  # commands sent towards the current reference step
     lowest, since_lowest = np.inf, 0  # at the last reference step: its lowest RMS, and commands since
-    prior = None  # where the tracker found the points on the previous frame
+    prior = None  # where the tracker found the points on the previous frame (with CARRY_PRIOR)
     while True:
         step, rgb = result.steps, world.frame()
         # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
         truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
-        points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views,
-                                                                   prior=prior if CARRY_PRIOR else None)
-        prior = (points, visible)
+        points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views, prior=prior)
+        prior = (points, visible) if CARRY_PRIOR else None
         # the points that could be seen: those the field shows on the robot in this reference frame
         on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
         if on_robot is not None:
