@@ -1,12 +1,15 @@
 """The model's 2D Jacobians of a task's tracked points against the sim's, along the task's reference.
 
     python benchmarks/bench_task_jacobians.py RUN --task NAME [--steps 0,20,42] [--epsilon 0.05]
+        [--offset CHANNEL=DELTA ...]
 
 For each chosen reference step: the sim robot is commanded to that step's command and settles; the
 reference's points that lie on the robot (the sim's truth, `njf_model.closed_loop.PointTruth`)
 are placed where they truly are; the model encodes the control camera's frame and renders their
 2D Jacobians (as the controller does); the sim's are central finite differences of the same
-points' true positions under ±epsilon per channel. Prints, per step and channel, the cosine
+points' true positions under ±epsilon per channel. ``--offset m6=0.5`` adds 0.5 (normalised units) to
+that channel's command at every step, clipped to the safe range: the Jacobians away from the path, where
+a loop that has let a joint drift must find its way back. Prints, per step and channel, the cosine
 between the two (over the points the model sees) and the ratio of their sizes, as JSON naming
 the machine. Evaluation only: a diagnosis of where the learnt Jacobian misleads the controller.
 
@@ -60,6 +63,17 @@ def directions(true: np.ndarray, markers: np.ndarray, learnt: np.ndarray) -> lis
     return rows
 
 
+def command_offset(items: list[str], names: list[str]) -> np.ndarray:
+    """(n,) the ``CHANNEL=DELTA`` items as an offset per command channel; an unknown channel is an error."""
+    offset = np.zeros(len(names))
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in names or not value:
+            raise SystemExit(f"--offset {item!r}: give CHANNEL=DELTA with CHANNEL one of {', '.join(names)}")
+        offset[names.index(name)] += float(value)
+    return offset
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -67,6 +81,8 @@ def main() -> None:
     parser.add_argument("--steps", help="Comma-separated reference steps [default: five spread over the task].")
     parser.add_argument("--epsilon", type=float, default=0.05, help="Finite-difference step, normalised units.")
     parser.add_argument("--track-scale", type=float, default=2.5)
+    parser.add_argument("--offset", action="append", default=[], metavar="CHANNEL=DELTA",
+                        help="Add DELTA (normalised) to CHANNEL's command at every step (repeatable).")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -86,13 +102,14 @@ def main() -> None:
     steps = [int(s) for s in args.steps.split(",")] if args.steps else \
         sorted(set(np.linspace(0, count - 1, 5).round().astype(int).tolist()))
     world.robot = SimRobot(world.scene, seed=0)
+    offset = command_offset(args.offset, [c.name for c in manifest.robot.commands])
 
     def true_positions():
         return reference.truth.locate(0, world, size)
 
     rows = []
     for k in steps:
-        u = task.commands[k].copy()
+        u = np.clip(task.commands[k] + offset, -1.0, 1.0)
         world.send(u)
         world.robot.settle(max_time=3.0)
         points, seen = true_positions()
@@ -121,14 +138,14 @@ def main() -> None:
                              "true_px_per_unit": float(norm_b / np.sqrt(max(used.sum(), 1)))})
         world.send(u)
         world.robot.settle(max_time=3.0)
-        rows.append({"reference_step": k, "points": int(used.sum()), "channels": channels,
+        rows.append({"reference_step": k, "command": u.round(4).tolist(), "points": int(used.sum()), "channels": channels,
                      "directions": directions(np.stack(true_columns, 1), np.stack(marker_columns, 1),
                                               learnt[used].reshape(-1, len(u)))})
     world.close()
     print(json.dumps({"benchmark": "task_jacobians", "machine": machine(),
                       "command": "python benchmarks/bench_task_jacobians.py " + " ".join(sys.argv[1:]),
                       "run": str(args.run), "checkpoint_step": model.step, "task": task.name, "camera": task.camera,
-                      "epsilon": args.epsilon, "steps": rows}, indent=1))
+                      "epsilon": args.epsilon, "offset": offset.tolist(), "steps": rows}, indent=1))
 
 
 if __name__ == "__main__":
