@@ -81,7 +81,13 @@ def controller_results(entry: dict, controllers: tuple[str, ...]):
 
 
 def aggregate(loops: list[dict]) -> dict:
-    return {"mean_final_marker_error_mm": float(np.mean([loop["final_marker_error_mm"] for loop in loops])),
+    """The loops' mean final error with its standard error, and their median: poppy's loops spread
+    10-20 mm from seed to seed, so two settings' means differ by chance by about twice the standard
+    error; compare them over the same seeds."""
+    errors = np.array([loop["final_marker_error_mm"] for loop in loops], dtype=np.float64)
+    sem = float(errors.std(ddof=1) / np.sqrt(len(errors))) if len(errors) > 1 else None
+    return {"mean_final_marker_error_mm": float(errors.mean()), "sem_final_marker_error_mm": sem,
+            "median_final_marker_error_mm": float(np.median(errors)),
             "reached": sum(loop["reached"] for loop in loops), "loops": loops}
 
 
