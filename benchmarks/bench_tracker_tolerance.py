@@ -81,9 +81,9 @@ def controller_results(entry: dict, controllers: tuple[str, ...]):
 
 
 def aggregate(loops: list[dict]) -> dict:
-    """The loops' mean final error with its standard error, and their median: poppy's loops spread
-    10-20 mm from seed to seed, so two settings' means differ by chance by about twice the standard
-    error; compare them over the same seeds."""
+    """The loops' mean final error with its standard error, and their median. Poppy's loops spread
+    10-20 mm from seed to seed, so a difference between two settings' means smaller than about twice
+    the standard error can be chance: compare them loop by loop over the same seeds."""
     errors = np.array([loop["final_marker_error_mm"] for loop in loops], dtype=np.float64)
     sem = float(errors.std(ddof=1) / np.sqrt(len(errors))) if len(errors) > 1 else None
     return {"mean_final_marker_error_mm": float(errors.mean()), "sem_final_marker_error_mm": sem,
