@@ -68,9 +68,13 @@ def command_offset(items: list[str], names: list[str]) -> np.ndarray:
     offset = np.zeros(len(names))
     for item in items:
         name, _, value = item.partition("=")
-        if name not in names or not value:
-            raise SystemExit(f"--offset {item!r}: give CHANNEL=DELTA with CHANNEL one of {', '.join(names)}")
-        offset[names.index(name)] += float(value)
+        try:
+            delta = float(value)
+        except ValueError:
+            delta = None
+        if name not in names or delta is None:
+            raise SystemExit(f"--offset {item!r}: give CHANNEL=DELTA, a number, with CHANNEL one of {', '.join(names)}")
+        offset[names.index(name)] += delta
     return offset
 
 
@@ -90,6 +94,7 @@ def main() -> None:
     dataset = Path(model.meta["dataset"])
     manifest = Dataset.open(dataset).manifest
     task = load_task(args.task, manifest.robot.name)
+    offset = command_offset(args.offset, [c.name for c in manifest.robot.commands])  # before the slow part
     capture = manifest.cameras[0]
     size = tuple(model.resolution)
     views = Views(size, (round(size[0] * args.track_scale), round(size[1] * args.track_scale)), model.input_resolution)
@@ -102,7 +107,6 @@ def main() -> None:
     steps = [int(s) for s in args.steps.split(",")] if args.steps else \
         sorted(set(np.linspace(0, count - 1, 5).round().astype(int).tolist()))
     world.robot = SimRobot(world.scene, seed=0)
-    offset = command_offset(args.offset, [c.name for c in manifest.robot.commands])
 
     def true_positions():
         return reference.truth.locate(0, world, size)
