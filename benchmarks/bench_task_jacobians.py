@@ -36,8 +36,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
 from njf_data.dataset import Dataset  # noqa: E402
+from njf_data.errors import NjfError  # noqa: E402
 from njf_data.sim import SimRobot  # noqa: E402
 from njf_model.closed_loop import SimWorld, Views, load_task, make_reference, model_camera, oracle_reference  # noqa: E402
+from njf_model.config import convert_setting  # noqa: E402
 from njf_model.control import projection_jacobians, surface_jacobians  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -68,13 +70,12 @@ def command_offset(items: list[str], names: list[str]) -> np.ndarray:
     offset = np.zeros(len(names))
     for item in items:
         name, _, value = item.partition("=")
+        if name not in names:
+            raise SystemExit(f"--offset {item!r}: no command channel {name!r}; known: {', '.join(names)}")
         try:
-            delta = float(value)
-        except ValueError:
-            delta = None
-        if name not in names or delta is None:
-            raise SystemExit(f"--offset {item!r}: give CHANNEL=DELTA, a number, with CHANNEL one of {', '.join(names)}")
-        offset[names.index(name)] += delta
+            offset[names.index(name)] += convert_setting(value, "float", name)
+        except NjfError as e:
+            raise SystemExit(f"--offset {item!r}: {e}") from None
     return offset
 
 
