@@ -74,8 +74,8 @@ class TrainingStep(nn.Module):
 class SampleStream:
     """Endless, resumable stream of training samples: epoch by epoch, reshuffled each epoch."""
 
-    def __init__(self, folders: list[Path], config: TrainConfig, epoch: int = 0, position: int = 0):
-        self.dataset = ShardDataset(folders, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed,
+    def __init__(self, indexes: list[ShardIndex], config: TrainConfig, epoch: int = 0, position: int = 0):
+        self.dataset = ShardDataset(indexes, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed,
                                     cache_mb=config.loader_cache_mb)
         self.epoch, self.position = epoch, position
         self._iterator = self._start()
@@ -247,7 +247,6 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     dataset, also_roots = datasets[0], [str(d.root.resolve()) for d in datasets[1:]]
     run = Path(run)
     rank, world = _distributed()
-    folders = [index.folder for index in indexes]
     index = indexes[0].index
     if len(indexes) > 1:  # near/far come from the robot's depths over every set
         index = {**index, "stats": pool_stats([i.index["stats"] for i in indexes])}
@@ -313,7 +312,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     optimizer, scheduler, jacobian_phase = _make_optimizer(field, config, start)
     if checkpoint is not None and checkpoint["jacobian_phase"] == jacobian_phase:
         optimizer.load_state_dict(checkpoint["optimizer"])
-    stream = SampleStream(folders, config, epoch, position)
+    stream = SampleStream(indexes, config, epoch, position)
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "config.json", to_json(config))

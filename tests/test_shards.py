@@ -13,6 +13,7 @@ from torch.utils.data import DataLoader
 
 from conftest import ORACLE_SOURCES, njf
 from njf_data.dataset import Dataset
+from njf_data.errors import SchemaError
 from njf_data.shards import ShardDataset, ShardError, ShardIndex, TrainingTuple
 from njf_data.shards import resample
 from njf_data.shards.stats import pool as pool_stats
@@ -140,6 +141,19 @@ def test_several_shard_sets_stream_as_one(finger: Dataset, tmp_path: Path) -> No
     assert Counter((s.episode, s.step) for s in pooled) == Counter(one + one)  # both sets' samples, once each
     with pytest.raises(ShardError, match="have no test shards"):
         ShardDataset([_train_only(finger, tmp_path / "a"), _train_only(finger, tmp_path / "b")], "test")
+
+
+def test_an_opened_index_streams_what_it_holds_without_reading_the_folder_again(finger: Dataset,
+                                                                                tmp_path: Path) -> None:
+    folder = tmp_path / "shards"
+    shutil.copytree(finger.path("shards"), folder)
+    opened = ShardIndex.open(folder)
+    by_folder = [(s.episode, s.step) for s in ShardDataset(folder, "train", shuffle_buffer=3, seed=2, as_tensors=False)]
+    (folder / "index.json").write_text("not json")  # a folder read again now fails
+    by_index = [(s.episode, s.step) for s in ShardDataset(opened, "train", shuffle_buffer=3, seed=2, as_tensors=False)]
+    assert by_index == by_folder
+    with pytest.raises(SchemaError, match="index.json"):
+        ShardDataset(folder, "train")
 
 
 def test_pooled_statistics_equal_those_of_the_sets_together() -> None:

@@ -101,13 +101,14 @@ def _reader_slot(rank: int | None, world_size: int | None) -> tuple[int, int]:
 class ShardDataset(IterableDataset):
     """Streams one split of a shard set; call :meth:`set_epoch` between epochs to reshuffle."""
 
-    def __init__(self, folder: Path | str | Sequence[Path | str], split: str = "train", *, shuffle_buffer: int = 0,
-                 seed: int = 0, verify: bool = True, rank: int | None = None, world_size: int | None = None,
-                 as_tensors: bool = True, cache_mb: float = 0):
-        folders = [folder] if isinstance(folder, (str, Path)) else list(folder)
+    def __init__(self, folder: Path | str | ShardIndex | Sequence[Path | str | ShardIndex], split: str = "train", *,
+                 shuffle_buffer: int = 0, seed: int = 0, verify: bool = True, rank: int | None = None,
+                 world_size: int | None = None, as_tensors: bool = True, cache_mb: float = 0):
+        sets = [folder] if isinstance(folder, (str, Path, ShardIndex)) else list(folder)
         # Several shard sets (captures of one robot and rig) stream as one: their shards are pooled,
-        # so an epoch shuffles across them. ``index`` is the first set's.
-        self.indexes = [ShardIndex.open(f) for f in folders]
+        # so an epoch shuffles across them. ``index`` is the first set's. An index already opened
+        # (and checked) by the caller is streamed as it is, not read again.
+        self.indexes = [s if isinstance(s, ShardIndex) else ShardIndex.open(s) for s in sets]
         self.index = self.indexes[0]
         self.cache_bytes = int(cache_mb * 2 ** 20)
         self._cache: dict[int, list[TrainingTuple]] = {}  # shard number -> this reader's samples of it
