@@ -78,7 +78,8 @@ def main() -> None:
         episode_truth = evaluator.truth(sample.episode)
         truth = episode_truth.observation(sample.step)
         for i in range(len(sample.camera_ids)):
-            encoding = evaluator.encode(model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
+            encoding = evaluator.encode(model.input_image(sample, i), sample.K[i], sample.world_from_camera[i],
+                                        sample.command)
             depth, _ = evaluator.render(encoding, sample.K[i], sample.world_from_camera[i])
             robot, reference = truth["robot"][i], truth["depth"][i]
             valid = valid_depth(reference, robot, model.far)

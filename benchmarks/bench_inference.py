@@ -93,14 +93,15 @@ def main() -> None:
                                      torch.as_tensor(pose, dtype=torch.float32)[None], pixels[None])
     hit = ray_bounds(origins, directions, model.box, model.near, model.far)[2]
     delta = np.full(len(model.command_names), 0.1)
-    encoding = model.encode(image, K, pose)
+    command = np.zeros(len(model.command_names))  # read only by a run trained with model.command_input
+    encoding = model.encode(image, K, pose, command)
     result = {
         "benchmark": "inference", "machine": machine(), "threads": torch.get_num_threads(),
         "model": str(args.run) if args.run else "default config, untrained weights",
         "resolution": [width, height], "input_resolution": list(model.input_resolution),
         "rays_per_image": width * height, "box_ray_fraction": round(float(hit.float().mean()), 4),
         "samples_per_ray": model.coarse + model.fine, "commands": len(model.command_names),
-        "encode_ms": timed(lambda: model.encode(image, K, pose), args.repeats),
+        "encode_ms": timed(lambda: model.encode(image, K, pose, command), args.repeats),
         "render_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels), args.repeats),
         "render_with_flow_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels, delta=delta),
                                                args.repeats),

@@ -118,7 +118,7 @@ def main() -> None:
         world.send(u)
         world.robot.settle(max_time=3.0)
         points, seen = true_positions()
-        encoding = model.encode(views.input_image(world.frame()), K, pose)
+        encoding = model.encode(views.input_image(world.frame()), K, pose, u)
         surface, J3, _, opacity = surface_jacobians(model.field.bind(encoding), K_t, pose_t, points, model.near,
                                                     model.far, coarse=model.coarse, fine=model.fine, box=model.box)
         learnt = projection_jacobians(surface, J3, K_t, pose_t).numpy().astype(np.float64)

@@ -36,6 +36,7 @@ class StepBatch:
     targets: RayTargets
     anchors: torch.Tensor  # (B, R, 3) the measured surface point of each ray (world; NaN where none is known)
     hit: torch.Tensor  # (B, R) bool: the ray crosses the robot box (all True without one); the others see nothing
+    command: torch.Tensor | None = None  # (B, n) the normalised command the input images were taken at
 
 
 def collate(samples: list[dict]) -> dict:
@@ -136,4 +137,4 @@ def make_batch(batch: dict, *, rays: int, robot_fraction: float, coarse: int, fi
     return StepBatch(input_images, input_K, batch["world_from_camera"][rows, inputs],
                      batch["depth"][rows, inputs], batch["mask"][rows, inputs], origins,
                      directions, torch.sort(sample_depths, -1).values, exit_, target_K, target_pose, batch["delta"],
-                     ray_targets, anchors, hit)
+                     ray_targets, anchors, hit, command=batch.get("command"))

@@ -395,7 +395,7 @@ def _render_reference_points(reference: Reference, model, K, world_from_camera) 
     surfaces = np.zeros(reference.tracks.shape[:2] + (3,))
     opacities = np.zeros(reference.tracks.shape[:2])
     for k, image in enumerate(reference.images):
-        encoding = model.encode(image, K, world_from_camera)
+        encoding = model.encode(image, K, world_from_camera, reference.commands[k])
         surface, *_, opacity = surface_jacobians(model.field.bind(encoding), K, world_from_camera,
                                                  reference.tracks[:, k], model.near, model.far,
                                                  coarse=model.coarse, fine=model.fine, box=model.box)
@@ -416,7 +416,8 @@ def render_masks(reference: Reference, model, K, world_from_camera, size: tuple[
     for k, image in enumerate(reference.images):
         rows, cols = _pixels_near(reference.tracks[:, k], size, MASK_MARGIN_PX)
         pixels = np.stack([cols, rows], axis=1).astype(np.float64)
-        *_, opacity = surface_jacobians(model.field.bind(model.encode(image, K, world_from_camera)), K,
+        encoding = model.encode(image, K, world_from_camera, reference.commands[k])
+        *_, opacity = surface_jacobians(model.field.bind(encoding), K,
                                         world_from_camera, pixels, model.near, model.far, coarse=model.coarse,
                                         fine=model.fine, box=model.box)
         masks[k, rows, cols] = opacity.numpy()

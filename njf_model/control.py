@@ -367,7 +367,7 @@ class JacobianController:
              u: np.ndarray) -> StepResult:
         p, timings, corrected, J_model = self.params, {}, False, None
         start = time.perf_counter()
-        encoding = self.model.encode(image, self.K, self.pose)
+        encoding = self.model.encode(image, self.K, self.pose, u)  # u: the command the frame shows, just sent
         timings["encode"] = time.perf_counter() - start
         start = time.perf_counter()
         n = len(points)

@@ -243,9 +243,9 @@ class Evaluator:
             self._truth[episode] = EpisodeTruth(self.dataset.root, episode, self.camera_ids, self.size)
         return self._truth[episode]
 
-    def encode(self, image, K, pose):
+    def encode(self, image, K, pose, command=None):
         started = time.perf_counter()
-        encoding = self.model.encode(image, K, pose)
+        encoding = self.model.encode(image, K, pose, command)
         self.timing["encodes"] += 1
         self.timing["encode_s"] += time.perf_counter() - started
         return encoding
@@ -273,7 +273,8 @@ class Evaluator:
         far, s = self.model.far, self.scale
         records, jacobians = [], []
         for i, input_camera in enumerate(sample.camera_ids):
-            encoding = self.encode(self.model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
+            encoding = self.encode(self.model.input_image(sample, i), sample.K[i], sample.world_from_camera[i],
+                                   sample.command)
             jacobian = self.jacobian_record(sample, i, encoding)
             if jacobian is not None:
                 jacobians.append(jacobian)
@@ -334,7 +335,7 @@ class Evaluator:
                                                  sum(map(ord, sample.episode))])
                     image, covered = black_patches(self.model.input_image(sample, i), ratio, rng)
                     achieved.append(covered)
-                    encoding = self.encode(image, sample.K[i], sample.world_from_camera[i])
+                    encoding = self.encode(image, sample.K[i], sample.world_from_camera[i], sample.command)
                     for j in self.targets(i):
                         depth, _ = self.render(encoding, sample.K[j], sample.world_from_camera[j])
                         errors["all"].append(depth_error_mm(depth, depth_refs[j], np.ones_like(robot[j]),

@@ -18,6 +18,12 @@ projection of the image features and sees the same point encoding. ``jacobian="s
 is the paper's form: a head on the shared trunk at every sample, predicted in the input
 camera's frame and rotated to the world (runs trained before the surface Jacobian existed
 load as this).
+
+``command_input`` (off by default; surface Jacobian only) also gives the Jacobian's MLP the
+command u the input image was taken at, the one thing besides the image that a controller always
+knows: it sent it. Where the image shows a joint too faintly to place it (poppy's wrist is a few
+pixels at 128x96), the command says where that joint was sent. Such a run needs the command at
+every encode (training takes the shards', control the one it last sent).
 """
 
 from __future__ import annotations
@@ -70,6 +76,7 @@ class FieldConfig:
     feature_skip: bool = _ARCHITECTURE.feature_skip  # feed the image features in again halfway up the trunk
     input_crop: bool = _ARCHITECTURE.input_crop  # encode the input image cropped to the robot box's projection
     crop_scale: int = _ARCHITECTURE.crop_scale  # input_size is the training resolution times this
+    command_input: bool = _ARCHITECTURE.command_input  # the surface Jacobian also sees the input's command
     box_low_m: tuple[float, float, float] | None = None  # the robot box (world) the crop frames
     box_high_m: tuple[float, float, float] | None = None
     input_size: tuple[int, int] | None = None  # (width, height) the encoder sees (the training resolution);
@@ -89,6 +96,7 @@ class Encoding:
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
     crop_grid: Tensor | None = None  # (B, H, W, 2) where the crop's pixels lie in the input image; None: not cropped
+    command_features: Tensor | None = None  # (B, G) the command's term in the surface Jacobian's first layer
 
 
 @dataclass
@@ -136,6 +144,8 @@ class NeuralJacobianField(nn.Module):
             self.offset_input = nn.Linear(1 + 2 * config.frequencies, config.width)
         if config.jacobian not in JACOBIAN_FORMS:
             raise ValueError(f"model.jacobian must be 'surface' or 'samples', not {config.jacobian!r}")
+        if config.command_input and config.jacobian != "surface":
+            raise ValueError("model.command_input needs model.jacobian='surface': the command enters its MLP")
         if config.jacobian == "samples":
             self.jacobian_head = nn.Sequential(nn.Linear(config.width, config.jacobian_hidden), nn.ReLU(inplace=True),
                                                nn.Linear(config.jacobian_hidden, 3 * config.n_commands))
@@ -152,7 +162,15 @@ class NeuralJacobianField(nn.Module):
 
     @shaped
     def encode(self, images: UInt8[Tensor, "B H W 3"], K: Float[Tensor, "B 3 3"],
-               world_from_camera: Float[Tensor, "B 4 4"]) -> Encoding:
+               world_from_camera: Float[Tensor, "B 4 4"], command: Tensor | None = None) -> Encoding:
+        """Encode input images; ``command`` (B, n), the normalised command each was taken at, is
+        needed by a field with ``command_input`` and ignored by one without."""
+        command_features = None
+        if self.config.command_input:
+            if command is None:
+                raise ValueError("this run's Jacobian sees the command its input image was taken at "
+                                 "(model.command_input): give the command with the image")
+            command_features = self.jacobian_network.command_input(command.to(torch.float32))
         crop_grid = None
         if self.config.input_crop and self.config.box_low_m is not None:
             size = tuple(self.config.input_size) if self.config.input_size else None
@@ -173,7 +191,7 @@ class NeuralJacobianField(nn.Module):
             if depth is not None:  # one lookup serves the Jacobian's features and the depth estimate
                 jacobian_features = torch.cat([jacobian_features, depth], 1)
         return Encoding(volume, depth, jacobian_features, K, world_from_camera, (images.shape[2], images.shape[1]),
-                        crop_grid)
+                        crop_grid, command_features)
 
     def bind(self, encoding: Encoding) -> "EncodedField":
         """The field of one encoded image, as the renderer's query: ``query(points)``, ``query.jacobian(points)``."""
@@ -222,6 +240,8 @@ class NeuralJacobianField(nn.Module):
         first = first + groups[0]
         if c.depth_prior:
             first = first + self.jacobian_network.offset_input(self._offset_encoding(camera_points, groups[-1]))
+        if encoding.command_features is not None:
+            first = first + encoding.command_features[:, None, :]
         jacobian = self.jacobian_network(first).unflatten(-1, (3, c.n_commands)) * c.jacobian_scale_m
         if c.coordinates == "world":
             return jacobian
@@ -264,6 +284,8 @@ class SurfaceJacobian(nn.Module):
         self.feature_input = nn.Conv2d(config.feature_dim, width, 1, bias=False)  # applied at encode time
         if config.depth_prior:
             self.offset_input = nn.Linear(1 + 2 * config.frequencies, width)
+        if config.command_input:
+            self.command_input = nn.Linear(config.n_commands, width, bias=False)
         self.hidden = nn.ModuleList([nn.Linear(width, width) for _ in range(config.jacobian_layers)])
         self.output = nn.Linear(width, 3 * config.n_commands)
 

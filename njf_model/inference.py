@@ -3,6 +3,7 @@ per-pixel Jacobians. Evaluation and control use only this.
 
     model = TrainedModel.load("runs/poppy")
     encoding = model.encode(image, K, world_from_camera)     # (H, W, 3) uint8, one view
+    # (a run trained with model.command_input also takes the command: encode(..., command=u))
     out = model.render(encoding, K, world_from_camera, pixels, delta=du)
     J2 = model.pixel_jacobians(encoding, K, world_from_camera, pixels)   # (N, 2, n)
 
@@ -84,10 +85,17 @@ class TrainedModel:
         field.load_state_dict(state["model"])
         return cls(field, meta, state["step"])
 
+    @property
+    def needs_command(self) -> bool:
+        """Whether the run's Jacobian sees the command its input image was taken at (``model.command_input``)."""
+        return bool(self.field.config.command_input)
+
     @torch.no_grad()
-    def encode(self, image, K, world_from_camera) -> Encoding:
+    def encode(self, image, K, world_from_camera, command=None) -> Encoding:
         """One view: image (H, W, 3) uint8 at the training resolution or, for a run that crops its input,
-        at :attr:`input_resolution`; K (3, 3) at the training resolution; world_from_camera (4, 4)."""
+        at :attr:`input_resolution`; K (3, 3) at the training resolution; world_from_camera (4, 4);
+        ``command`` (n,), the normalised command the image was taken at: needed where
+        :attr:`needs_command`, ignored elsewhere."""
         image = _tensor(image, torch.uint8)
         size = tuple(image.shape[1::-1])
         if size not in (self.resolution, self.input_resolution):
@@ -96,7 +104,16 @@ class TrainedModel:
         K = _tensor(K)
         if size != self.resolution:
             K = scaled_intrinsics(K, size[0] / self.resolution[0])
-        return self.field.encode(image[None], K[None], _tensor(world_from_camera)[None])
+        if self.needs_command:
+            if command is None:
+                raise NjfError("this run's Jacobian sees the command its input image was taken at "
+                               "(model.command_input): pass the command with the image")
+            command = _tensor(command).reshape(1, -1)
+            if command.shape[1] != len(self.command_names):
+                raise NjfError(f"the command has {command.shape[1]} channels, the run takes {len(self.command_names)}")
+        else:
+            command = None
+        return self.field.encode(image[None], K[None], _tensor(world_from_camera)[None], command)
 
     def input_image(self, sample, i: int) -> np.ndarray:
         """Camera i of a shard sample as this run's encoder takes it: its larger copy where the run was

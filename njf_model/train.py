@@ -56,7 +56,7 @@ class TrainingStep(nn.Module):
         self.field, self.weights = field, weights
 
     def forward(self, batch: StepBatch) -> dict[str, torch.Tensor]:
-        encoding = self.field.encode(batch.input_images, batch.input_K, batch.input_world_from_camera)
+        encoding = self.field.encode(batch.input_images, batch.input_K, batch.input_world_from_camera, batch.command)
         outputs = render_rays_that_hit(self.field.bind(encoding), batch.hit, batch.origins, batch.directions,
                                        batch.depths, delta=batch.delta, target_K=batch.target_K,
                                        target_world_from_camera=batch.target_world_from_camera,
@@ -288,6 +288,9 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     box_corners = {} if box is None else {"box_low_m": tuple(box[0]), "box_high_m": tuple(box[1])}
     if config.model.jacobian not in JACOBIAN_FORMS:
         raise NjfError(f"model.jacobian={config.model.jacobian!r}: use 'surface' (the default) or 'samples'")
+    if config.model.command_input and config.model.jacobian != "surface":
+        raise NjfError("model.command_input=true feeds the command to the surface Jacobian's MLP: "
+                       "keep model.jacobian='surface'")
     checked_widths(config.model.encoder_widths)
     checked_refine_blocks(config.model.encoder_refine_blocks, config.model.feature_dim)
     checked_stage_blocks(config.model.encoder_stage_blocks, tuple(config.model.encoder_widths))

@@ -220,7 +220,7 @@ def visualize(run: Path | str, episode: str, step: int, camera: str | None = Non
     out = Path(out) if out else Path(run) / "visualize" / f"{episode}-{step:06d}-{camera}"
     width, height = model.resolution
     K, pose, image = sample.K[i], sample.world_from_camera[i], sample.rgb[i]
-    encoding = model.encode(model.input_image(sample, i), K, pose)
+    encoding = model.encode(model.input_image(sample, i), K, pose, sample.command)
     rendered = model.render(encoding, K, pose, image_pixels(width, height), delta=sample.delta)
     names, colours = model.command_names, channel_colours(len(model.command_names))
     paths = {"jacobian": out / "jacobian.png", "motion": out / "motion.png", "depth": out / "depth.png",

@@ -14,6 +14,7 @@ import torch
 
 from conftest import ORACLE_SOURCES, njf, tiny_finger_shards
 from njf_data.dataset import Dataset
+from njf_data.errors import NjfError
 from njf_data.shards import ShardIndex
 from njf_model.cameras import pixel_rays, project
 from njf_model.encoder import ImageEncoder
@@ -527,6 +528,31 @@ def test_a_run_with_a_larger_input_crop_encodes_at_that_size(shards: Path, tmp_p
     assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "model.crop_scale=2",
                "--set", "model.input_crop=false", "--quiet") == 1
     assert "with model.input_crop=true" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_a_run_whose_jacobian_sees_the_command_needs_it_and_answers_to_it(shards: Path, tmp_path: Path,
+                                                                          capsys) -> None:
+    run = tmp_path / "command"
+    assert njf("train", shards, "--out", run, "--steps", "6", *TINY, "--set", "model.command_input=true",
+               "--set", "learning_rate=0.02", "--quiet") == 0
+    model = TrainedModel.load(run)
+    assert model.needs_command
+    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
+    image, K, pose = model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0]
+    with pytest.raises(NjfError, match="pass the command"):
+        model.encode(image, K, pose)
+    points = torch.tensor([[0.0, 0.0, 0.05], [0.01, 0.02, 0.08]])
+    at_sent = model.field.query_jacobian(model.encode(image, K, pose, sample.command), points[None])
+    elsewhere = model.field.query_jacobian(model.encode(image, K, pose, -np.asarray(sample.command) + 0.5),
+                                           points[None])
+    assert at_sent.shape == (1, 2, 3, 2) and not torch.allclose(at_sent, elsewhere)
+    # the command reaches the Jacobian only: density and colour are the image's alone
+    one, other = (model.query(model.encode(image, K, pose, u), points) for u in (sample.command, [0.9, -0.9]))
+    assert torch.equal(one.density, other.density) and torch.equal(one.rgb, other.rgb)
+    capsys.readouterr()
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "2", *TINY, "--set", "model.command_input=true",
+               "--set", "model.jacobian=samples", "--quiet") == 1
+    assert "keep model.jacobian='surface'" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
 def _first_test_sample(shards: Path) -> tuple[str, int]:
