@@ -1,7 +1,7 @@
 """What a run's Jacobian could be taught: an oracle probe on its frozen encoder (sim datasets only).
 
     python benchmarks/bench_jacobian_probe.py RUN [--dataset D] [--step N] [--teacher jacobians|motion|flow]
-        [--position-only] [--extra-dataset D2 | --fit-dataset D2] [--out FILE]
+        [--position-only] [--joint-input | --command-input] [--extra-dataset D2 | --fit-dataset D2] [--out FILE]
 
 The run's encoder is frozen; a fresh MLP (3 x 256) maps what the run's Jacobian network sees at a point
 (the encoder's features at its projection into the input view, its position, its offset from the
@@ -14,7 +14,12 @@ relative Frobenius error and cosine per channel. A probe that the run matches sa
 its signal holds; a probe that generalises badly even from the true Jacobians says the capture has too
 few configurations. `--fit-dataset` fits on another capture's training episodes instead, scored on the
 same held-out ones: two captures of as many steps whose poses spread differently compared on equal
-terms. Evaluation only: the sim's truth never reaches training. JSON out, machine named.
+terms. `--joint-input` also gives the probe the sim's joint positions at the sample's step (an oracle
+input: with `--position-only` too it sees the configuration and the point, not the image), which
+tells a capture with too few configurations from features that do not show the configuration.
+`--command-input` gives it the sample's command instead (the shards' own, not the sim's truth; with
+any teacher): what a Jacobian conditioned on the command it was sent could learn.
+Evaluation only: the sim's truth never reaches training. JSON out, machine named.
 """
 
 from __future__ import annotations
@@ -47,16 +52,18 @@ JACOBIAN_SCALE_M = 0.1  # the probe's outputs are J in units of 10 cm per normal
 class FrozenInputs:
     """The Jacobian network's inputs at world points of one encoded view, from the frozen run."""
 
-    def __init__(self, model: TrainedModel, position_only: bool):
-        self.model, self.position_only, self.raw = model, position_only, {}
+    def __init__(self, model: TrainedModel, position_only: bool, configuration: str = ""):
+        # configuration: "" (the image alone), "joints" (the sim's, an oracle) or "command" (the shards')
+        self.model, self.position_only, self.configuration, self.raw = model, position_only, configuration, {}
         # the encoder's own features, before the field's learnt projections of them: a hook keeps them
         model.field.encoder.register_forward_hook(lambda module, inputs, output: self.raw.__setitem__("f", output))
 
     def encode(self, sample, i: int):
-        return self.model.encode(self.model.input_image(sample, i), sample.K[i], sample.world_from_camera[i])
+        return self.model.encode(self.model.input_image(sample, i), sample.K[i], sample.world_from_camera[i],
+                                 sample.command)
 
     @torch.no_grad()
-    def __call__(self, encoding, points: torch.Tensor) -> torch.Tensor:
+    def __call__(self, encoding, points: torch.Tensor, sample, truth=None) -> torch.Tensor:
         field = self.model.field
         camera_points = to_camera(points[None], encoding.world_from_camera)
         features = _sample_volume(self.raw["f"], encoding, camera_points)[0]
@@ -66,7 +73,11 @@ class FrozenInputs:
                                      field.config.frequencies)
         if self.position_only:
             features = torch.zeros_like(features)
-        return torch.cat([features, position, offset], -1)
+        parts = [features, position, offset]
+        if self.configuration:
+            values = truth.state["joint_positions"][sample.step] if self.configuration == "joints" else sample.command
+            parts.append(torch.as_tensor(values, dtype=torch.float32).expand(len(points), -1))
+        return torch.cat(parts, -1)
 
 
 def marker_views(evaluator: Evaluator, inputs: FrozenInputs, split: str):
@@ -82,7 +93,7 @@ def marker_views(evaluator: Evaluator, inputs: FrozenInputs, split: str):
             after = truth.state["markers"][sample.step + 1]
             encoding = inputs.encode(sample, i)
             world = torch.as_tensor(points[visible], dtype=torch.float32)
-            rows["x"].append(inputs(encoding, world))
+            rows["x"].append(inputs(encoding, world, sample, truth))
             with torch.no_grad():
                 rows["run"].append(inputs.model.field.query_jacobian(encoding, world[None])[0])
             rows["truth"].append(torch.as_tensor(jacobians[visible], dtype=torch.float32))
@@ -107,7 +118,7 @@ def pixel_flows(evaluator: Evaluator, inputs: FrozenInputs, generator: np.random
             pixels = torch.as_tensor(np.stack([xs, ys], -1), dtype=torch.float32)
             origins, directions = pixel_rays(K, pose, pixels)  # directions at camera z = 1: times the z-depth
             world = origins + directions * torch.as_tensor(depth[ys, xs], dtype=torch.float32)[:, None]
-            rows["x"].append(inputs(inputs.encode(sample, i), world))
+            rows["x"].append(inputs(inputs.encode(sample, i), world, sample))
             # d pixel / d world point (2 x 3): the pixel motion of each world axis moved by one
             rows["projection"].append(projection_jacobians(world, torch.eye(3).expand(len(world), 3, 3), K, pose))
             rows["delta"].append(torch.as_tensor(sample.delta, dtype=torch.float32).expand(len(world), -1))
@@ -162,6 +173,9 @@ def main() -> None:
     parser.add_argument("--step", type=int, help="Checkpoint step [default: the latest].")
     parser.add_argument("--teacher", choices=("jacobians", "motion", "flow"), default="jacobians")
     parser.add_argument("--position-only", action="store_true", help="Zero the image features: position alone.")
+    parser.add_argument("--joint-input", action="store_true", help="Also give the probe the sim's joint positions "
+                        "(an oracle input; marker teachers only).")
+    parser.add_argument("--command-input", action="store_true", help="Also give the probe the sample's command.")
     parser.add_argument("--extra-dataset", type=Path, help="Another sim capture of the robot whose episodes (both "
                         "splits) add training configurations (teacher jacobians or motion).")
     parser.add_argument("--fit-dataset", type=Path, help="Another sim capture of the robot whose training "
@@ -170,6 +184,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.joint_input and args.command_input:
+        parser.error("--joint-input and --command-input are two configurations: give one")
+    if args.joint_input and args.teacher == "flow":
+        parser.error("--joint-input reads the sim's joints of marker views: use it with --teacher jacobians or motion")
     if args.extra_dataset and args.teacher == "flow":
         parser.error("--extra-dataset adds marker views: use it with --teacher jacobians or motion")
     if args.extra_dataset and args.fit_dataset:
@@ -182,7 +200,8 @@ def main() -> None:
     model = TrainedModel.load(args.run, checkpoint)
     dataset = args.dataset or Path(model.meta["dataset"])
     evaluator = sim_evaluator(parser, model, dataset, "test")
-    inputs = FrozenInputs(model, args.position_only)
+    configuration = "joints" if args.joint_input else "command" if args.command_input else ""
+    inputs = FrozenInputs(model, args.position_only, configuration)
     held_out = marker_views(evaluator, inputs, "test")
     fitted_on = sim_evaluator(parser, model, args.fit_dataset, "train", needs_truth=args.teacher != "flow") \
         if args.fit_dataset else evaluator
@@ -199,7 +218,7 @@ def main() -> None:
         predicted = probe((held_out["x"] - mean) / std).view(len(held_out["x"]), 3, -1) * JACOBIAN_SCALE_M
     result = {"benchmark": "jacobian_probe", "machine": machine(), "command": " ".join(sys.argv),
               "run": str(args.run), "step": args.step, "dataset": str(dataset), "teacher": args.teacher,
-              "position_only": args.position_only, "extra_dataset": str(args.extra_dataset or ""),
+              "position_only": args.position_only, "configuration_input": configuration or None, "extra_dataset": str(args.extra_dataset or ""),
               "fit_dataset": str(args.fit_dataset or ""),
               "training_points": len(train["x"]), "held_out_marker_views": len(held_out["x"]),
               "run_at_true_points": scores(held_out["run"], held_out["truth"]),
