@@ -83,7 +83,8 @@ class HalfWallModel:
     near, far, coarse, fine, box = 0.5, 1.5, 64, 16, None
     field = SimpleNamespace(bind=lambda encoding: half_wall_query)
 
-    def encode(self, image, K, world_from_camera):
+    def encode(self, image, K, world_from_camera, command=None):
+        self.command = command  # what a run trained with model.command_input would see
         return None
 
 
@@ -119,10 +120,12 @@ def test_rays_that_show_nothing_are_rendered_again_only_every_few_steps(monkeypa
 
 def test_too_few_points_hold_the_robot_still() -> None:
     points = np.array([[3.0, y] for y in (4.0, 8.0, 12.0, 16.0, 20.0)])  # five points on the wall
-    targets, visible, u = points + 1.0, np.ones(len(points), bool), np.zeros(3)
-    enough = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(), ControlParams(min_points=5))
+    targets, visible, u = points + 1.0, np.ones(len(points), bool), np.array([0.1, -0.2, 0.3])
+    model = HalfWallModel()
+    enough = JacobianController(model, K.numpy(), POSE.numpy(), ControlParams(min_points=5))
     result = enough.step(None, points, targets, visible, u)
     assert result.used.all() and np.abs(result.du).max() > 1e-3
+    assert np.array_equal(model.command, u)  # the frame is encoded with the command it was taken at
     too_few = JacobianController(HalfWallModel(), K.numpy(), POSE.numpy(), ControlParams(min_points=6))
     result = too_few.step(None, points, targets, visible, u)
     assert not result.used.any() and np.all(result.du == 0)
@@ -310,7 +313,7 @@ def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
         return FieldOutputs(out.density * (points[..., 0] < 0).float(), out.rgb, out.jacobian)
 
     def model_of(query):
-        return SimpleNamespace(encode=lambda image, K, pose: None, field=SimpleNamespace(bind=lambda encoding: query),
+        return SimpleNamespace(encode=lambda image, K, pose, command=None: None, field=SimpleNamespace(bind=lambda encoding: query),
                                near=0.5, far=1.5, coarse=200, fine=32, box=None)
 
     on, off = [5.0, 10.0], [25.0, 10.0]  # pixel x < 15.5 looks at x < 0
