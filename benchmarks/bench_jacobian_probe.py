@@ -218,7 +218,8 @@ def main() -> None:
         predicted = probe((held_out["x"] - mean) / std).view(len(held_out["x"]), 3, -1) * JACOBIAN_SCALE_M
     result = {"benchmark": "jacobian_probe", "machine": machine(), "command": " ".join(sys.argv),
               "run": str(args.run), "step": args.step, "dataset": str(dataset), "teacher": args.teacher,
-              "position_only": args.position_only, "configuration_input": configuration or None, "extra_dataset": str(args.extra_dataset or ""),
+              "position_only": args.position_only, "configuration_input": configuration or None,
+              "extra_dataset": str(args.extra_dataset or ""),
               "fit_dataset": str(args.fit_dataset or ""),
               "training_points": len(train["x"]), "held_out_marker_views": len(held_out["x"]),
               "run_at_true_points": scores(held_out["run"], held_out["truth"]),

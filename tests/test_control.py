@@ -313,7 +313,8 @@ def test_reference_points_are_kept_where_the_field_renders_the_robot() -> None:
         return FieldOutputs(out.density * (points[..., 0] < 0).float(), out.rgb, out.jacobian)
 
     def model_of(query):
-        return SimpleNamespace(encode=lambda image, K, pose, command=None: None, field=SimpleNamespace(bind=lambda encoding: query),
+        return SimpleNamespace(encode=lambda image, K, pose, command=None: None,
+                               field=SimpleNamespace(bind=lambda encoding: query),
                                near=0.5, far=1.5, coarse=200, fine=32, box=None)
 
     on, off = [5.0, 10.0], [25.0, 10.0]  # pixel x < 15.5 looks at x < 0
