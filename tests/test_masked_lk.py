@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from njf_data.motion.masked_lk import refine, residuals, weighted_templates
+from njf_data.motion.masked_lk import refine, refine_pyramid, residuals, template_pyramid, weighted_templates
 
 SHIFT = np.array([0.6, -0.35])  # the bar's true motion, pixels
 
@@ -74,3 +74,23 @@ def test_the_residual_is_least_where_the_robot_pixels_match() -> None:
     assert np.all(at_truth[:2] < 0.5 * residuals(templates, live, points)[:2])
     assert np.isinf(at_truth[2])  # no robot pixel in the window: no match to judge
     np.testing.assert_allclose(residuals(templates, live, points[:1] + SHIFT, rows=np.array([0])), at_truth[:1])
+
+
+def test_coarse_to_fine_finds_a_motion_beyond_the_window_that_one_level_cannot() -> None:
+    far = np.array([7.3, -4.6])  # more than the 6-pixel half-width of a window
+    reference, mask = bar_scene((0.0, 0.0), left=50, width=24)
+    live, _ = bar_scene(far, left=50, width=24)
+    points = np.array([[x, y] for x in (58.0, 62.0, 66.0) for y in (34.0, 46.0, 58.0)])
+    inside = cv2.erode(mask, np.ones((5, 5), np.uint8))
+    one_level, _ = refine(weighted_templates(reference, inside, points, radius=6), live, points)
+    assert np.all(np.linalg.norm(one_level - (points + far), axis=1) > 1.0)
+    pyramid = template_pyramid(reference, inside, points, levels=3, radius=6)
+    assert len(pyramid) == 3 and pyramid[2].centres[0] @ [1, 0] == points[0, 0] / 4
+    found, converged = refine_pyramid(pyramid, live, points)
+    assert converged.all()
+    np.testing.assert_allclose(found - points, np.tile(far, (len(points), 1)), atol=0.05)
+    # one level of the pyramid is the plain refinement
+    single = template_pyramid(reference, inside, points, levels=1, radius=6)
+    start = points + far - 0.4
+    np.testing.assert_allclose(refine_pyramid(single, live, start)[0],
+                               refine(weighted_templates(reference, inside, points, radius=6), live, start)[0])

@@ -10,8 +10,9 @@ model's resolution, upsampled, the same frames read 0.95 of the motion and half 
 Translation only, inverse compositional (Baker and Matthews): the template's gradients and its
 weighted 2x2 normal matrix are computed once per template frame (:func:`weighted_templates`) and
 each live frame costs one bicubic resampling of the windows per iteration (:func:`refine`). It
-refines a start close to the answer, a pixel or two (pyramidal Lucas-Kanade's own estimate): it
-has no pyramid.
+refines a start close to the answer, a pixel or two (pyramidal Lucas-Kanade's own estimate).
+:func:`template_pyramid` and :func:`refine_pyramid` do the same coarse to fine, for a start further
+off than a window's half-width: the weights keep the table out of every level.
 """
 
 from __future__ import annotations
@@ -111,3 +112,33 @@ def residuals(templates: WeightedTemplates, live_gray: np.ndarray, positions: np
     total = weights.sum((1, 2))
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(total > 0, np.sqrt((weights * difference ** 2).sum((1, 2)) / total), np.inf)
+
+
+def template_pyramid(gray: np.ndarray, weights: np.ndarray, centres: np.ndarray, levels: int, radius: int = 6,
+                     min_weight: float = 0.15) -> tuple[WeightedTemplates, ...]:
+    """:func:`weighted_templates` at ``levels`` scales, finest first: each level the previous one's
+    image and weights through ``cv2.pyrDown`` (half the size; pixel i there is pixel 2i here)."""
+    image = np.ascontiguousarray(gray, dtype=np.float32)
+    weight = np.ascontiguousarray(weights, dtype=np.float32)
+    centres = np.asarray(centres, np.float64)
+    pyramid = []
+    for level in range(levels):
+        pyramid.append(weighted_templates(image, weight, centres / 2 ** level, radius, min_weight))
+        image, weight = cv2.pyrDown(image), cv2.pyrDown(weight)
+    return tuple(pyramid)
+
+
+def refine_pyramid(pyramid: tuple[WeightedTemplates, ...], live_gray: np.ndarray, start: np.ndarray,
+                   rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine` coarse to fine over :func:`template_pyramid`'s levels from ``start`` (R, 2),
+    finest-level pixels: (positions (R, 2), converged (R,) bool at the finest level). A level that
+    does not converge for a point hands its start on to the next finer one."""
+    lives = [np.ascontiguousarray(live_gray, dtype=np.float32)]
+    for _ in range(len(pyramid) - 1):
+        lives.append(cv2.pyrDown(lives[-1]))
+    position = np.asarray(start, np.float64) / 2 ** (len(pyramid) - 1)
+    for level in reversed(range(len(pyramid))):
+        position, converged = refine(pyramid[level], lives[level], position, rows)
+        if level:
+            position = position * 2.0
+    return position, converged
