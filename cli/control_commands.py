@@ -56,6 +56,10 @@ def control_options(func):
                      help="lk: the loop's tracker (Lucas-Kanade refined on the pixels the run's field shows "
                           "as robot); lk-plain: Lucas-Kanade alone; oracle: the sim's true point positions "
                           "(measures the controller apart from the tracker; sim only, never a deployable setting)."),
+        click.option("--refine-levels", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Scales the tracker's weighted refinement runs over, coarse to fine (1: the tracking "
+                          "resolution only). 3 follows a link further than one window; measured in "
+                          "docs/control-history.md (forty-fifth session)."),
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Seed of the loop: the sim robot's noise (backlash, jitter) in the loop and in the filmed reference. "
                           "A loop's outcome varies with it by 10-20 mm on poppy; benchmarks/bench_control_loops.py "
@@ -71,7 +75,8 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
-         min_points, robust_px, max_step, correction, always_correct, tracking, seed, out, quiet, as_json, scenarios, controllers):
+         min_points, robust_px, max_step, correction, always_correct, tracking, refine_levels, seed, out, quiet,
+         as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
 
@@ -85,7 +90,7 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                            robust_px=robust_px, correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
-                                 progress=progress, tracking=tracking, seed=seed)
+                                 progress=progress, tracking=tracking, refine_levels=refine_levels, seed=seed)
     paths = write_pictures(document, pictures, out or run / "control")
     return document, paths
 

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from njf_data.commands import denormalize  # noqa: E402
 from njf_data.errors import NjfError  # noqa: E402
 from njf_data.motion.flow import dis_estimator, gray  # noqa: E402
-from njf_data.motion.masked_lk import refine, residuals, weighted_templates  # noqa: E402
+from njf_data.motion.masked_lk import refine, refine_pyramid, residuals, template_pyramid  # noqa: E402
 from njf_data.motion.tracking import TrackParams, track_points  # noqa: E402
 from njf_data.shards.resample import resize_rgb, scale_intrinsics  # noqa: E402
 from njf_data.sim import Markers, SimRenderer, SimRobot, load_scene, make_rig  # noqa: E402
@@ -500,18 +500,21 @@ def _track_from(reference: Reference, k: int, live_gray: np.ndarray, views: View
 
 
 MASK_WINDOW_PX = 6  # half-width of the weighted windows, tracking pixels
+MASK_PYRAMID_LEVELS = 1  # scales the weighted refinement runs over, coarse to fine (1: the tracking resolution only)
 
 
-def _templates(reference: Reference, k: int, views: Views):
-    """Reference frame k's weighted template windows (cached): the field's opacity upsampled to the
-    tracking resolution, weighted 2 opacity - 1 clipped to [0, 1] so that a pixel counts only where
-    the field is more sure of the robot than not (the edge of a link, half table, counts little)."""
-    if k not in reference.templates:
+def _templates(reference: Reference, k: int, views: Views, levels: int = 1):
+    """Reference frame k's weighted template windows (cached), finest level first: the field's
+    opacity upsampled to the tracking resolution, weighted 2 opacity - 1 clipped to [0, 1] so that a
+    pixel counts only where the field is more sure of the robot than not (the edge of a link, half
+    table, counts little); ``levels`` scales of them."""
+    if (k, levels) not in reference.templates:
         opacity = cv2.resize(reference.masks[k], views.track_size, interpolation=cv2.INTER_LINEAR)
         weights = np.clip(2.0 * opacity - 1.0, 0.0, 1.0)
-        reference.templates[k] = weighted_templates(reference.gray[k], weights, views.to_track(reference.tracks[:, k]),
-                                                    radius=MASK_WINDOW_PX)
-    return reference.templates[k]
+        reference.templates[k, levels] = template_pyramid(reference.gray[k], weights,
+                                                          views.to_track(reference.tracks[:, k]), levels,
+                                                          radius=MASK_WINDOW_PX)
+    return reference.templates[k, levels]
 
 
 # Off: the loop measured worse with it on the fresh seed-4 run (MIT seeds 0-2 3.9, 12.8, 9.6 mm against
@@ -542,7 +545,7 @@ def _start_from_prior(templates, live_gray: np.ndarray, positions: np.ndarray, o
 
 
 def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb_px: float = 1.0,
-           prior: tuple[np.ndarray, np.ndarray] | None = None):
+           prior: tuple[np.ndarray, np.ndarray] | None = None, levels: int | None = None):
     """(positions (N, 2) model px, visible (N,)) of the reference points in the live frame, tracked
     from reference frame k and checked by tracking back.
 
@@ -567,10 +570,10 @@ def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb
     positions, ok = _track_from(reference, k, live_gray, views, everyone, fb_px)
     if reference.masks is not None:  # the found points refined on their robot pixels only
         found = np.flatnonzero(ok)
-        templates = _templates(reference, k, views)
-        positions[found], _ = refine(templates, live_gray, positions[found], found)
+        pyramid = _templates(reference, k, views, MASK_PYRAMID_LEVELS if levels is None else levels)
+        positions[found], _ = refine_pyramid(pyramid, live_gray, positions[found], found)
         if prior is not None:
-            _start_from_prior(templates, live_gray, positions, ok, views.to_track(prior[0]), prior[1])
+            _start_from_prior(pyramid[0], live_gray, positions, ok, views.to_track(prior[0]), prior[1])
     lost = np.flatnonzero(~ok)
     if k > 0 and ok.mean() < RETRY_BELOW:
         again, found = _track_from(reference, k - 1, live_gray, views, lost, fb_px)
@@ -621,7 +624,8 @@ class OracleError:
 def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, controller: str, *, model=None,
              K=None, world_from_camera=None, params: ControlParams = ControlParams(),
              broyden: BroydenParams = BroydenParams(), seed: int = 0, snapshots: int = 8,
-             tracking: str = "lk", oracle_error: OracleError | None = None) -> LoopResult:
+             tracking: str = "lk", oracle_error: OracleError | None = None,
+             refine_levels: int | None = None) -> LoopResult:
     """Run one controller ("njf" or "broyden") on the task; the robot starts at rest (u = 0).
 
     ``tracking``: "lk" finds the points in each frame (:func:`locate`); "oracle" takes their true
@@ -629,7 +633,8 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     controller apart from the tracker. With the truth recorded (``make_reference(truth=True)``)
     each step also logs how far the tracker is from it (``tracking_error_px``: median over the
     points it sees that lie on the robot) and the true RMS distance still to go (``true_rms_px``).
-    ``oracle_error`` (with the oracle only) corrupts its positions as :class:`OracleError` says."""
+    ``oracle_error`` (with the oracle only) corrupts its positions as :class:`OracleError` says.
+    ``refine_levels``: the scales of the tracker's weighted refinement (default MASK_PYRAMID_LEVELS)."""
     if tracking not in TRACKERS:
         raise NjfError(f"unknown tracking {tracking!r}; choose one of {', '.join(TRACKERS)}")
     if tracking == "oracle" and reference.truth is None:
@@ -655,7 +660,8 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
         truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
         start = time.perf_counter()
         live_gray = views.track_gray(rgb)
-        points, visible = truth if tracking == "oracle" else locate(reference, k, live_gray, views, prior=prior)
+        points, visible = (truth if tracking == "oracle"
+                           else locate(reference, k, live_gray, views, prior=prior, levels=refine_levels))
         prior = (points, visible) if CARRY_PRIOR else None
         # the points that could be seen: those the field shows on the robot in this reference frame
         on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None

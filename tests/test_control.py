@@ -417,6 +417,25 @@ def test_the_tracker_holds_a_thin_link_from_where_it_found_it_on_the_previous_fr
     np.testing.assert_allclose(held, truth, atol=0.01)
 
 
+def test_the_tracker_refined_coarse_to_fine_follows_a_link_further_than_one_scale_does() -> None:
+    from njf_model.closed_loop import Views, locate
+    from tests.test_masked_lk import bar_scene
+
+    views = Views((32, 24), (128, 96))
+    shift = np.array([9.0, -5.0])  # tracking pixels: beyond the weighted window's half-width (6)
+    frame, bar = bar_scene((0.0, 0.0), left=52, width=16)
+    live, _ = bar_scene(shift, left=52, width=16)
+    points = np.array([[x, y] for x in np.arange(54.0, 67.0, 3.0) for y in (30.0, 40.0, 50.0, 60.0)])
+    reference = _bar_reference(views, frame, bar, points)
+    truth = views.to_model(points + shift)
+    # the premise: pyramidal Lucas-Kanade settles on the background and one scale cannot reach the bar
+    one, seen = locate(reference, 0, live.astype(np.uint8), views, levels=1)
+    assert seen.sum() >= 5 and np.median(np.linalg.norm(one - truth, axis=1)[seen]) > 1.0
+    three, seen_three = locate(reference, 0, live.astype(np.uint8), views, levels=3)
+    np.testing.assert_array_equal(seen_three, seen)  # refining does not change which points are seen
+    np.testing.assert_allclose(three[seen], truth[seen], atol=0.01)
+
+
 def test_a_wrong_prior_does_not_move_a_point_the_tracker_found() -> None:
     from njf_model.closed_loop import Views, locate
     from tests.test_masked_lk import SHIFT, bar_scene
@@ -650,6 +669,20 @@ def test_the_loop_seed_is_taken_and_recorded(finger_run, tmp_path: Path, capsys)
         assert json.loads(capsys.readouterr().out)["seed"] == seed
 
 
+def test_the_trackers_refinement_scales_are_taken_recorded_and_checked(finger_run, tmp_path: Path, capsys) -> None:
+    from njf_data.errors import NjfError
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    task = write_task(tmp_path, max_steps=2)
+    assert njf("control", run, "--task", task, "--dataset", dataset, "--refine-levels", "3",
+               "--out", tmp_path / "out", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["refine_levels"] == 3
+    assert njf("control", run, "--task", task, "--dataset", dataset, "--refine-levels", "0") != 0
+    with pytest.raises(NjfError, match="at least 1"):
+        control(run, str(task), dataset=dataset, controllers=("njf",), refine_levels=0)
+
+
 def test_an_unknown_task_is_one_clear_error(finger_run, capsys) -> None:
     dataset, run = finger_run
     assert njf("control", run, "--task", "juggle", "--dataset", dataset) == 1
@@ -662,8 +695,11 @@ def test_the_command_line_defaults_are_the_controllers(command) -> None:
     # from ControlParams, which the Python API and the demo use.
     from njf_cli.main import cli
 
+    from njf_model.closed_loop import MASK_PYRAMID_LEVELS
+
     defaults = {p.name: p.default for p in cli.commands[command].params}
     params = ControlParams()
     for name in ("damping", "max_step", "min_points", "robust_px", "correction"):
         assert defaults[name] == getattr(params, name), name
     assert defaults["always_correct"] == (not params.gate_correction)
+    assert defaults["refine_levels"] == MASK_PYRAMID_LEVELS
