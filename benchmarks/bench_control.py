@@ -10,6 +10,7 @@ stand in for the camera and the robot, are not timed. With ``--run`` a trained r
 otherwise a field of the default configuration with untrained weights (the same cost).
 
     PYTHONPATH=. python benchmarks/bench_control.py [--run RUN] [--points 200] [--threads 1] [--tracking lk|lk-plain]
+        [--refine-levels N]
 
 Prints one JSON object naming the machine and its load average.
 """
@@ -31,7 +32,7 @@ import torch  # noqa: E402
 
 from bench_inference import default_model  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import Reference, Views, locate  # noqa: E402
+from njf_model.closed_loop import MASK_PYRAMID_LEVELS, Reference, Views, locate  # noqa: E402
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -44,6 +45,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--track-scale", type=float, default=2.5)
     parser.add_argument("--tracking", choices=("lk", "lk-plain"), default="lk")
+    parser.add_argument("--refine-levels", type=int, default=MASK_PYRAMID_LEVELS,
+                        help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96, box_centre_m=(0.0, 0.0, 0.0))
@@ -67,7 +70,7 @@ def main() -> None:
     for step in range(args.steps + 1):
         image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
         start = time.perf_counter()
-        locate(reference, 0, frame[..., 0], views)
+        locate(reference, 0, frame[..., 0], views, levels=args.refine_levels)
         t_track = time.perf_counter() - start
         out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u)
         if step == 0:
@@ -78,7 +81,9 @@ def main() -> None:
         times["total"].append(t_track + sum(out.timings_s.values()))
     median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
-                      "threads": args.threads, "tracking": args.tracking, "resolution": [width, height], "track_resolution": [tw, th],
+                      "threads": args.threads, "tracking": args.tracking,
+                      "refine_levels": args.refine_levels,
+                      "resolution": [width, height], "track_resolution": [tw, th],
                       "points": args.points, "run": str(args.run) if args.run else None,
                       "median_ms": median_ms, "loop_hz": 1000.0 / median_ms["total"],
                       "model_hz": 1000.0 / (median_ms["encode"] + median_ms["render"] + median_ms["solve"])},

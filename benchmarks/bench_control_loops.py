@@ -3,16 +3,17 @@ on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
         [--scenario clean] [--track-scale S] [--max-advance N] [--targets 2d|3d] [--set NAME=VALUE]
-        [--no-baseline] [--tracking lk|lk-plain]
+        [--no-baseline] [--tracking lk|lk-plain] [--refine-levels N]
 
 One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame,
 refined on the pixels the run's field shows as robot, as `njf eval-control` runs it; ``--tracking
-lk-plain`` without the refinement); ``--track-scale`` overrides the task's tracking resolution (its
-``track_scale``, else 2.5 times the run's), ``--max-advance`` the task's ``max_advance`` (the most
-reference steps advanced on one frame), ``--targets`` the task's targets (image points or the
-reference points lifted to the world), ``--set NAME=VALUE`` changes a ControlParams field as in
-benchmarks/bench_tracker_tolerance.py. The loops' spread is large (10-20 mm on poppy), so compare
-means over the same seeds. Prints one JSON object naming the machine; evaluation only.
+lk-plain`` without the refinement; ``--refine-levels`` sets over how many scales it refines);
+``--track-scale`` overrides the task's tracking resolution (its ``track_scale``, else 2.5 times the
+run's), ``--max-advance`` the task's ``max_advance`` (the most reference steps advanced on one
+frame), ``--targets`` the task's targets (image points or the reference points lifted to the world),
+``--set NAME=VALUE`` changes a ControlParams field as in benchmarks/bench_tracker_tolerance.py. The
+loops' spread is large (10-20 mm on poppy), so compare means over the same seeds. Prints one JSON
+object naming the machine; evaluation only.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import SCENARIOS, TARGET_KINDS  # noqa: E402
+from njf_model.closed_loop import MASK_PYRAMID_LEVELS, SCENARIOS, TARGET_KINDS  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
 
 
@@ -44,6 +45,8 @@ def main() -> None:
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
     parser.add_argument("--tracking", default="lk", choices=("lk", "lk-plain"),
                         help="the loop's tracker, or Lucas-Kanade without its weighted refinement")
+    parser.add_argument("--refine-levels", type=int, default=MASK_PYRAMID_LEVELS,
+                        help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -52,13 +55,15 @@ def main() -> None:
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking=args.tracking,
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
-                              max_advance=args.max_advance, targets=args.targets)
+                              max_advance=args.max_advance, targets=args.targets, refine_levels=args.refine_levels)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
             print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
-              "seeds": seeds, "tracking": args.tracking, "targets": document["targets"], "track_scale": args.track_scale,
+              "seeds": seeds, "tracking": args.tracking,
+              "refine_levels": args.refine_levels,
+              "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "track_resolution": document["track_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}

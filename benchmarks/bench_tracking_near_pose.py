@@ -3,16 +3,17 @@
     python benchmarks/bench_tracking_near_pose.py DATASET --task NAME [--run RUN] [--sigmas 0.003,0.01,0.03,0.1]
         [--trials 6] [--seed 0] [--steps last|every:N|K,K,...]
 
-Where the loop spends most of its commands, at the last reference step a fraction of a pixel from the
-target, what the tracker reads decides where the loop stops. The task's reference video is filmed
-as `njf eval-control` films it (the dataset gives the rig and robot); then, ``--trials`` times per
-``--sigmas`` value, the robot is sent to the last reference command plus Gaussian noise of that
-standard deviation per channel (normalised units) and the live frame is read by the loop's tracker
-(`closed_loop.locate`) twice: Lucas-Kanade alone ("plain") and refined on the template's robot
-pixels ("weighted"). Scored on the points that truly lie on the robot and are seen: the true RMS
-distance to the targets, the RMS the tracker reads (what the loop's threshold compares), the
-median error against the truth, and the median share of the true motion read (points moving more
-than 0.05 px; 1 is exact, 0 reads no motion). Model pixels throughout.
+Where the loop spends most of its commands, at the last reference step a fraction of a pixel from
+the target, what the tracker reads decides where the loop stops. The task's reference video is
+filmed as `njf eval-control` films it (the dataset gives the rig and robot); then, ``--trials``
+times per ``--sigmas`` value, the robot is sent to the last reference command plus Gaussian noise of
+that standard deviation per channel (normalised units) and the live frame is read by the loop's
+tracker (`closed_loop.locate`): Lucas-Kanade alone ("plain") and refined on the template's robot
+pixels ("weighted"; with ``--levels``, also coarse to fine over each of those numbers of scales).
+Scored on the points that truly lie on the robot and are seen: the true RMS distance to the targets,
+the RMS the tracker reads (what the loop's threshold compares), the median error against the truth,
+and the median share of the true motion read (points moving more than 0.05 px; 1 is exact, 0 reads
+no motion). Model pixels throughout.
 
 ``--steps`` moves the test along the path: each chosen reference step in turn is the pose the robot
 is sent near and the frame tracked from (``every:N``, every Nth step from the first; or a list
@@ -99,6 +100,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resolution", default="128x96", help="The model's resolution without --run.")
     parser.add_argument("--steps", default="last", help="Reference steps to test at: last, every:N or K,K,...")
+    parser.add_argument("--levels", default="1",
+                        help="Comma-separated scales of the weighted refinement to score, each its own row "
+                             "(closed_loop.MASK_PYRAMID_LEVELS; 1 is the tracking resolution only).")
     args = parser.parse_args()
 
     manifest = Dataset.open(args.dataset).manifest
@@ -123,16 +127,19 @@ def main() -> None:
         else:
             weighted = replace(reference, masks=np.stack(masks))
         plain = replace(weighted, masks=None)
+        trackers = {"plain": (plain, None)}
+        for levels in (int(v) for v in args.levels.split(",")):
+            trackers["weighted" if levels == 1 else f"weighted-{levels}-levels"] = (weighted, levels)
         rows = []
         for sigma in (float(s) for s in args.sigmas.split(",")):
-            scores = {"plain": [], "weighted": []}
+            scores = {name: [] for name in trackers}
             for k in steps:
                 for _ in range(args.trials):
                     world.send(np.clip(task.commands[k] + rng.normal(0, sigma, len(world.low)), -1, 1))
                     truth, seen = weighted.truth.locate(k, world, size)
                     live = views.track_gray(world.frame())
-                    for name, ref in (("plain", plain), ("weighted", weighted)):
-                        found, tracked = locate(ref, k, live, views)
+                    for name, (ref, levels) in trackers.items():
+                        found, tracked = locate(ref, k, live, views, levels=levels)
                         scores[name].append(score(found, seen & tracked, truth, weighted.tracks[:, k]))
             row = {"sigma": sigma}
             for name, trials in scores.items():
