@@ -128,6 +128,12 @@ def template_pyramid(gray: np.ndarray, weights: np.ndarray, centres: np.ndarray,
     return tuple(pyramid)
 
 
+# A coarse level only has to bring the next one within reach: fewer iterations, to a tenth of its own
+# pixel (the finest level refines to 0.02). Half the cost of running every level as the finest.
+COARSE_ITERATIONS = 8
+COARSE_TOLERANCE_PX = 0.1
+
+
 def refine_pyramid(pyramid: tuple[WeightedTemplates, ...], live_gray: np.ndarray, start: np.ndarray,
                    rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine` coarse to fine over :func:`template_pyramid`'s levels from ``start`` (R, 2),
@@ -137,8 +143,8 @@ def refine_pyramid(pyramid: tuple[WeightedTemplates, ...], live_gray: np.ndarray
     for _ in range(len(pyramid) - 1):
         lives.append(cv2.pyrDown(lives[-1]))
     position = np.asarray(start, np.float64) / 2 ** (len(pyramid) - 1)
-    for level in reversed(range(len(pyramid))):
-        position, converged = refine(pyramid[level], lives[level], position, rows)
-        if level:
-            position = position * 2.0
-    return position, converged
+    for level in reversed(range(1, len(pyramid))):
+        position, _ = refine(pyramid[level], lives[level], position, rows, iterations=COARSE_ITERATIONS,
+                             tolerance_px=COARSE_TOLERANCE_PX)
+        position = position * 2.0
+    return refine(pyramid[0], lives[0], position, rows)
