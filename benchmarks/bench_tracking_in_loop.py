@@ -12,8 +12,7 @@ their target; 1 is exact, 0 reads none of it). Model pixels throughout.
 
 A loop that drifts through a joint the tracker cannot read shows it here: the bodies that joint
 moves read a small share while their true distance grows. ``--refine-levels``: the scales of the
-tracker's weighted refinement. Prints one JSON object
-naming the machine; evaluation only.
+tracker's weighted refinement. Prints one JSON object naming the machine; evaluation only.
 """
 
 from __future__ import annotations
@@ -29,30 +28,17 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import njf_model.closed_loop as closed_loop  # noqa: E402
+from bench_tracking_near_pose import score  # noqa: E402
 from machine import machine  # noqa: E402
 from njf_data.dataset import Dataset  # noqa: E402
 from njf_model.control_eval import DEFAULT_TRACK_SCALE  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
-MOVING_PX = 0.05  # points truly this far from their target count for the share read
-
 
 def body_scores(found, tracked, truth, seen, targets, bodies) -> dict:
-    """{body: scores} over the points found, seen and on a body."""
+    """{body: bench_tracking_near_pose.score} over the points found, seen and on that body."""
     use = tracked & seen & (bodies >= 0)
-    true, read = truth - targets, found - targets
-    error = np.linalg.norm(found - truth, axis=1)
-    scores = {}
-    for body in np.unique(bodies[use]):
-        rows = use & (bodies == body)
-        moving = rows & (np.linalg.norm(true, axis=1) > MOVING_PX)
-        share = (read[moving] * true[moving]).sum(1) / (true[moving] ** 2).sum(1)
-        scores[int(body)] = {"points": int(rows.sum()),
-                             "true_rms_px": round(float(np.sqrt((true[rows] ** 2).sum(1).mean())), 3),
-                             "read_rms_px": round(float(np.sqrt((read[rows] ** 2).sum(1).mean())), 3),
-                             "error_px_median": round(float(np.median(error[rows])), 3),
-                             "share_read_median": round(float(np.median(share)), 3) if share.size else None}
-    return scores
+    return {int(body): score(found, use & (bodies == body), truth, targets) for body in np.unique(bodies[use])}
 
 
 def main() -> None:
@@ -89,8 +75,8 @@ def main() -> None:
         found, tracked = tracker(ref, k, live_gray, views_, **options)
         truth, seen = ref.truth.locate(k, world, size)
         on_robot = ref.on_robot[:, k] if ref.on_robot is not None else np.ones(len(tracked), bool)
-        steps.append({"reference_step": int(k), "lost": int((~tracked & seen & on_robot).sum()),
-                      "bodies": body_scores(found, tracked & on_robot, truth, seen, ref.tracks[:, k], ref.truth.bodies[k])})
+        scores = body_scores(found, tracked & on_robot, truth, seen, ref.tracks[:, k], ref.truth.bodies[k])
+        steps.append({"reference_step": int(k), "lost": int((~tracked & seen & on_robot).sum()), "bodies": scores})
         return found, tracked
 
     closed_loop.locate = scored_locate
