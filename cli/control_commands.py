@@ -60,6 +60,10 @@ def control_options(func):
                      help="Scales the tracker's weighted refinement runs over, coarse to fine (1: the tracking "
                           "resolution only). 3 follows a link further than one window; measured in "
                           "docs/control-history.md (forty-fifth session)."),
+        click.option("--overlap-encode/--serial-encode", default=True, show_default=True,
+                     help="Encode each frame on a second thread while its points are tracked (the same "
+                          "commands; on two cores a step takes the longer of the two, not their sum), or "
+                          "one after the other."),
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Seed of the loop: the sim robot's noise (backlash, jitter) in the loop and in the filmed reference. "
                           "A loop's outcome varies with it by 10-20 mm on poppy; benchmarks/bench_control_loops.py "
@@ -75,7 +79,8 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
-         min_points, robust_px, max_step, correction, always_correct, tracking, refine_levels, seed, out, quiet,
+         min_points, robust_px, max_step, correction, always_correct, tracking, refine_levels, overlap_encode, seed,
+         out, quiet,
          as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
@@ -90,7 +95,8 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                            robust_px=robust_px, correction=correction, gate_correction=not always_correct)
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
-                                 progress=progress, tracking=tracking, refine_levels=refine_levels, seed=seed)
+                                 progress=progress, tracking=tracking, refine_levels=refine_levels,
+                                 overlap_encode=overlap_encode, seed=seed)
     paths = write_pictures(document, pictures, out or run / "control")
     return document, paths
 

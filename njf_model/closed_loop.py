@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -36,6 +37,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
 import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from njf_data.commands import denormalize  # noqa: E402
 from njf_data.errors import NjfError  # noqa: E402
@@ -601,6 +603,10 @@ class LoopResult:
     skipped_reference_steps: int = 0  # moved on from after the task's advance_after commands, not reached
 
 
+# The NJF loop encodes each frame on a second thread while it tracks the points in it: the two need
+# only the frame, and on two cores the step's latency becomes the longer of them, not their sum.
+OVERLAP_ENCODE = True
+
 # "lk": pyramidal Lucas-Kanade refined on the robot's pixels (the reference's masks, where it has them);
 # "lk-plain": pyramidal Lucas-Kanade alone; "oracle": the sim's true positions
 TRACKERS = ("lk", "lk-plain", "oracle")
@@ -625,7 +631,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
              K=None, world_from_camera=None, params: ControlParams = ControlParams(),
              broyden: BroydenParams = BroydenParams(), seed: int = 0, snapshots: int = 8,
              tracking: str = "lk", oracle_error: OracleError | None = None,
-             refine_levels: int | None = None) -> LoopResult:
+             refine_levels: int | None = None, overlap_encode: bool = OVERLAP_ENCODE) -> LoopResult:
     """Run one controller ("njf" or "broyden") on the task; the robot starts at rest (u = 0).
 
     ``tracking``: "lk" finds the points in each frame (:func:`locate`); "oracle" takes their true
@@ -634,7 +640,9 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     each step also logs how far the tracker is from it (``tracking_error_px``: median over the
     points it sees that lie on the robot) and the true RMS distance still to go (``true_rms_px``).
     ``oracle_error`` (with the oracle only) corrupts its positions as :class:`OracleError` says.
-    ``refine_levels``: the scales of the tracker's weighted refinement (default MASK_PYRAMID_LEVELS)."""
+    ``refine_levels``: the scales of the tracker's weighted refinement (default MASK_PYRAMID_LEVELS).
+    ``overlap_encode``: the NJF controller encodes each frame on a second thread while the points are
+    tracked in it (the same commands result; the latency is the longer of the two, not their sum)."""
     if tracking not in TRACKERS:
         raise NjfError(f"unknown tracking {tracking!r}; choose one of {', '.join(TRACKERS)}")
     if tracking == "oracle" and reference.truth is None:
@@ -654,81 +662,99 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     held = 0  # commands sent towards the current reference step
     lowest, since_lowest = np.inf, 0  # at the last reference step: its lowest RMS, and commands since
     prior = None  # where the tracker found the points on the previous frame (with CARRY_PRIOR)
-    while True:
-        step, rgb = result.steps, world.frame()
-        # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
-        truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
-        start = time.perf_counter()
-        live_gray = views.track_gray(rgb)
-        points, visible = (truth if tracking == "oracle"
-                           else locate(reference, k, live_gray, views, prior=prior, levels=refine_levels))
-        prior = (points, visible) if CARRY_PRIOR else None
-        # the points that could be seen: those the field shows on the robot in this reference frame
-        on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
-        if on_robot is not None:
-            visible = visible & on_robot
-        t_track = time.perf_counter() - start
-        targets = reference.tracks[:, k]
-        if corruption is not None:
-            points = (targets + oracle_error.shrink * (points - targets)
-                      + corruption.normal(0.0, oracle_error.noise_px, points.shape))
-        rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
-        markers = world.markers.positions(world.robot)
-        result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),
-                             "marker_error_mm": _marker_error_mm(markers, reference.markers[k]),
-                             "goal_error_mm": _marker_error_mm(markers, reference.markers[-1]),
-                             "max_joint_error_deg": _max_joint_error_deg(world, reference.joints[k])}
-                            | _against_truth(reference, k, truth, points, visible))
-        if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
-            result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
-        expected = on_robot.sum() if on_robot is not None else len(visible)
-        enough_seen = visible.sum() >= MIN_VISIBLE * expected
-        converged = False  # settled at the last reference step (final_patience)
-        done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and enough_seen
-        if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
-            done = False  # this frame has advanced its share: a command towards the new target first
-        if not done and k < K_ref - 1 and task.advance_after and held >= task.advance_after:
-            result.skipped_reference_steps += 1  # held long enough: on to the next target, not reached
-            k, advanced, held = k + 1, advanced + 1, 0
-            continue
-        if k == K_ref - 1 and task.final_patience and not done:
-            if rms < (1.0 - FINAL_GAIN) * lowest:
-                lowest, since_lowest = rms, 0
-            else:
-                since_lowest += 1
-            # settled only while enough points are seen: a reading from a few is a stall, not an arrival
-            converged = since_lowest >= task.final_patience and enough_seen
-        last = (done and k == K_ref - 1) or converged or step == task.max_steps
-        if last and result.snapshots[-1][0] != step:
-            result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
-        if done or converged:
-            result.per_step_marker_error_mm.append(_marker_error_mm(markers, reference.markers[k]))
-            if k == K_ref - 1:
-                result.reached, result.stop_reason = True, "converged" if converged else "reached"
-                break
-            k, advanced, held = k + 1, advanced + 1, 0
-            continue  # the next target from the same frame: no command was sent, no step spent
-        if step == task.max_steps:
-            break
-        if baseline is not None:
-            baseline.observe(points, visible)
+    # A worker for the encoder, with the torch threads the loop has (set per thread).
+    encoder = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(torch.get_num_threads(),)) \
+        if njf is not None and overlap_encode else None
+    encoding = None  # this frame's encoding, on its way: kept until a command is sent, since until then
+    # the loop takes the same frame again (the next reference step from it)
+    try:
+        while True:
+            step, rgb = result.steps, world.frame()
+            # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
+            truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
             start = time.perf_counter()
-            du = baseline.step(points, targets, visible, u)
-            times["solve"].append(time.perf_counter() - start)
-            times["total"].append(t_track + times["solve"][-1])
-        else:
-            image = views.input_image(rgb)
-            goal = targets if task.targets == "2d" else reference.world_points[:, k]
-            out = njf.step(image, points, goal, visible, u)
-            for name, seconds in out.timings_s.items():
-                times[name].append(seconds)
-            times["total"].append(t_track + sum(out.timings_s.values()))
-            du = out.du
-            result.corrected_steps += int(out.corrected)
-        times["track"].append(t_track)
-        u = np.clip(u + du, -1.0, 1.0)
-        world.send(u)
-        result.steps, advanced, held = result.steps + 1, 0, held + 1
+            if encoder is not None and encoding is None:
+                encoding = encoder.submit(njf.encode, views.input_image(rgb), u)
+            live_gray = views.track_gray(rgb)
+            points, visible = (truth if tracking == "oracle"
+                               else locate(reference, k, live_gray, views, prior=prior, levels=refine_levels))
+            prior = (points, visible) if CARRY_PRIOR else None
+            # the points that could be seen: those the field shows on the robot in this reference frame
+            on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
+            if on_robot is not None:
+                visible = visible & on_robot
+            t_track = time.perf_counter() - start
+            if encoding is not None:
+                encoding.result()  # the frame tracked and encoded: what the step waits for
+            t_ready = time.perf_counter() - start
+            targets = reference.tracks[:, k]
+            if corruption is not None:
+                points = (targets + oracle_error.shrink * (points - targets)
+                          + corruption.normal(0.0, oracle_error.noise_px, points.shape))
+            rms = float(np.sqrt(np.mean(np.sum((targets - points)[visible] ** 2, axis=1)))) if visible.any() else np.inf
+            markers = world.markers.positions(world.robot)
+            result.trace.append({"step": step, "reference_step": k, "rms_px": rms, "visible": int(visible.sum()),
+                                 "marker_error_mm": _marker_error_mm(markers, reference.markers[k]),
+                                 "goal_error_mm": _marker_error_mm(markers, reference.markers[-1]),
+                                 "max_joint_error_deg": _max_joint_error_deg(world, reference.joints[k])}
+                                | _against_truth(reference, k, truth, points, visible))
+            if step in snap_at and (not result.snapshots or result.snapshots[-1][0] != step):
+                result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
+            expected = on_robot.sum() if on_robot is not None else len(visible)
+            enough_seen = visible.sum() >= MIN_VISIBLE * expected
+            converged = False  # settled at the last reference step (final_patience)
+            done = rms < (task.final_px if k == K_ref - 1 else task.advance_px) and enough_seen
+            if done and k < K_ref - 1 and task.max_advance and advanced >= task.max_advance:
+                done = False  # this frame has advanced its share: a command towards the new target first
+            if not done and k < K_ref - 1 and task.advance_after and held >= task.advance_after:
+                result.skipped_reference_steps += 1  # held long enough: on to the next target, not reached
+                k, advanced, held = k + 1, advanced + 1, 0
+                continue
+            if k == K_ref - 1 and task.final_patience and not done:
+                if rms < (1.0 - FINAL_GAIN) * lowest:
+                    lowest, since_lowest = rms, 0
+                else:
+                    since_lowest += 1
+                # settled only while enough points are seen: a reading from a few is a stall, not an arrival
+                converged = since_lowest >= task.final_patience and enough_seen
+            last = (done and k == K_ref - 1) or converged or step == task.max_steps
+            if last and result.snapshots[-1][0] != step:
+                result.snapshots.append((step, live_gray, views.to_track(points), views.to_track(targets)))
+            if done or converged:
+                result.per_step_marker_error_mm.append(_marker_error_mm(markers, reference.markers[k]))
+                if k == K_ref - 1:
+                    result.reached, result.stop_reason = True, "converged" if converged else "reached"
+                    break
+                k, advanced, held = k + 1, advanced + 1, 0
+                continue  # the next target from the same frame: no command was sent, no step spent
+            if step == task.max_steps:
+                break
+            if baseline is not None:
+                baseline.observe(points, visible)
+                start = time.perf_counter()
+                du = baseline.step(points, targets, visible, u)
+                times["solve"].append(time.perf_counter() - start)
+                times["total"].append(t_track + times["solve"][-1])
+            else:
+                goal = targets if task.targets == "2d" else reference.world_points[:, k]
+                if encoding is not None:
+                    out = njf.step(None, points, goal, visible, u, encoded=encoding.result())
+                else:
+                    out = njf.step(views.input_image(rgb), points, goal, visible, u)
+                for name, seconds in out.timings_s.items():
+                    times[name].append(seconds)
+                ready = t_ready if encoding is not None else t_track + out.timings_s["encode"]
+                times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
+                du = out.du
+                result.corrected_steps += int(out.corrected)
+            times["track"].append(t_track)
+            u = np.clip(u + du, -1.0, 1.0)
+            world.send(u)
+            encoding = None  # a new frame comes
+            result.steps, advanced, held = result.steps + 1, 0, held + 1
+    finally:
+        if encoder is not None:
+            encoder.shutdown()
     result.reference_steps_done = len(result.per_step_marker_error_mm)
     result.final_markers = world.markers.positions(world.robot)
     result.final_joints = world.robot.joint_positions()

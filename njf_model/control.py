@@ -262,6 +262,15 @@ def _per_point(state: np.ndarray | None, n: int, fill) -> np.ndarray:
 
 
 @dataclass
+class EncodedFrame:
+    """A frame the controller has encoded (:meth:`JacobianController.encode`), with how long it took:
+    the loop encodes on a second thread while it tracks the points in the same frame."""
+
+    encoding: object  # njf_model.field.Encoding
+    seconds: float
+
+
+@dataclass
 class StepResult:
     du: np.ndarray                 # (n,) normalised command change
     used: np.ndarray               # (N,) bool: points that took part in the solve
@@ -363,12 +372,20 @@ class JacobianController:
         if self.params.damping_patience and self.steps_at_cap >= self.params.damping_patience:
             self.damping_scale, self.steps_at_cap = 1.0, 0
 
-    def step(self, image: np.ndarray, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
-             u: np.ndarray) -> StepResult:
-        p, timings, corrected, J_model = self.params, {}, False, None
+    def encode(self, image: np.ndarray, u: np.ndarray) -> EncodedFrame:
+        """Encode the frame; ``u``: the command it shows (the one just sent), which a run whose
+        Jacobian sees the command needs. Safe to call on another thread than :meth:`step`."""
         start = time.perf_counter()
-        encoding = self.model.encode(image, self.K, self.pose, u)  # u: the command the frame shows, just sent
-        timings["encode"] = time.perf_counter() - start
+        encoding = self.model.encode(image, self.K, self.pose, u)
+        return EncodedFrame(encoding, time.perf_counter() - start)
+
+    def step(self, image: np.ndarray | None, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
+             u: np.ndarray, encoded: EncodedFrame | None = None) -> StepResult:
+        """One command change; ``encoded``: the frame already encoded (:meth:`encode`; ``image`` may
+        then be None), or None to encode ``image`` here."""
+        p, timings, corrected, J_model = self.params, {}, False, None
+        encoded = encoded or self.encode(image, u)
+        encoding, timings["encode"] = encoded.encoding, encoded.seconds
         start = time.perf_counter()
         n = len(points)
         previous = _per_point(self.depth_guess, n, np.nan)  # NaN: no guess, render coarse-to-fine

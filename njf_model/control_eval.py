@@ -23,7 +23,7 @@ import torch
 from njf_data.dataset import Dataset
 from njf_data.errors import NjfError
 from njf_data.jsonio import validate
-from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OracleError, SimWorld, Views, keep_robot_points,
+from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, OracleError, SimWorld, Views, keep_robot_points,
                                    lift_reference, load_task, make_reference, model_camera, oracle_reference,
                                    run_loop)
 from njf_model.control import ControlParams
@@ -73,14 +73,16 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
             params: ControlParams = ControlParams(), max_steps: int | None = None, targets: str | None = None,
             track_scale: float | None = None, seed: int = 0, threads: int = 1, progress=None,
             tracking: str = "lk", oracle_error: OracleError | None = None,
-            max_advance: int | None = None, refine_levels: int | None = None) -> tuple[dict, dict]:
+            max_advance: int | None = None, refine_levels: int | None = None,
+            overlap_encode: bool = OVERLAP_ENCODE) -> tuple[dict, dict]:
     """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
     ``tracking="oracle"`` gives both controllers the sim's true point positions instead of the
     tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
     ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates.
     ``track_scale`` (tracking resolution / the run's) overrides the task's, whose default is 2.5.
     ``refine_levels``: the scales of the tracker's weighted refinement (closed_loop.locate; default
-    closed_loop.MASK_PYRAMID_LEVELS)."""
+    closed_loop.MASK_PYRAMID_LEVELS). ``overlap_encode``: NJF encodes each frame on a second thread
+    while its points are tracked (closed_loop.run_loop; the same commands, a shorter step)."""
     refine_levels = MASK_PYRAMID_LEVELS if refine_levels is None else refine_levels
     if refine_levels < 1:
         raise NjfError(f"refine_levels {refine_levels} must be at least 1 (1: the tracking resolution only)")
@@ -101,7 +103,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
                 "track_resolution": list(views.track_size), "tracking": tracking,
-                "refine_levels": refine_levels, "seed": seed,
+                "refine_levels": refine_levels, "overlap_encode": overlap_encode, "seed": seed,
                 "params": params.to_json(),
                 **({"oracle_error": oracle_error.to_json()} if oracle_error is not None else {}),
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
@@ -134,7 +136,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 started = time.perf_counter()
                 results[name] = run_loop(world, reference, task, views, name, model=model, K=K,
                                          world_from_camera=pose, params=params, seed=seed, tracking=tracking,
-                                         oracle_error=oracle_error, refine_levels=refine_levels)
+                                         oracle_error=oracle_error, refine_levels=refine_levels,
+                                         overlap_encode=overlap_encode)
                 runs[name] = _summary(results[name], reference, world) | {"points": len(reference.tracks),
                                                                           "wall_s": time.perf_counter() - started}
                 if progress:

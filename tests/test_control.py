@@ -683,6 +683,26 @@ def test_the_trackers_refinement_scales_are_taken_recorded_and_checked(finger_ru
         control(run, str(task), dataset=dataset, controllers=("njf",), refine_levels=0)
 
 
+def test_encoding_beside_the_tracker_sends_the_same_commands_as_one_after_the_other(finger_run, tmp_path: Path,
+                                                                                  capsys) -> None:
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    task = str(write_task(tmp_path, max_steps=4))
+    loops = {}
+    for overlap in (True, False):
+        document, pictures = control(run, task, dataset=dataset, controllers=("njf",), overlap_encode=overlap)
+        assert document["overlap_encode"] is overlap
+        result = pictures["clean"]["njf"]
+        assert result.steps >= 1 and result.timings_ms["encode"] > 0
+        loops[overlap] = (result.final_command, [t["rms_px"] for t in result.trace])
+    np.testing.assert_array_equal(loops[True][0], loops[False][0])
+    assert loops[True][1] == loops[False][1]
+    assert njf("control", run, "--task", task, "--dataset", dataset, "--serial-encode", "--out", tmp_path / "out",
+               "--json") == 0
+    assert json.loads(capsys.readouterr().out)["overlap_encode"] is False
+
+
 def test_an_unknown_task_is_one_clear_error(finger_run, capsys) -> None:
     dataset, run = finger_run
     assert njf("control", run, "--task", "juggle", "--dataset", dataset) == 1
@@ -695,7 +715,7 @@ def test_the_command_line_defaults_are_the_controllers(command) -> None:
     # from ControlParams, which the Python API and the demo use.
     from njf_cli.main import cli
 
-    from njf_model.closed_loop import MASK_PYRAMID_LEVELS
+    from njf_model.closed_loop import MASK_PYRAMID_LEVELS, OVERLAP_ENCODE
 
     defaults = {p.name: p.default for p in cli.commands[command].params}
     params = ControlParams()
@@ -703,3 +723,4 @@ def test_the_command_line_defaults_are_the_controllers(command) -> None:
         assert defaults[name] == getattr(params, name), name
     assert defaults["always_correct"] == (not params.gate_correction)
     assert defaults["refine_levels"] == MASK_PYRAMID_LEVELS
+    assert defaults["overlap_encode"] == OVERLAP_ENCODE
