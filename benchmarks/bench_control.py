@@ -4,13 +4,14 @@ Times what the loop does per step (njf_model.closed_loop / control): locating th
 in the live frame (``closed_loop.locate``: pyramidal Lucas-Kanade forward and back, at
 ``--track-scale`` times the model's resolution, then refined on the template's robot pixels, here a
 mask that covers every window, so every point is refined; ``--tracking lk-plain``: without the
-refinement), encoding the frame, rendering the points'
+refinement), encoding the frame (on a second thread while the points are located, as the loop does;
+``--serial-encode``: one after the other), rendering the points'
 surface Jacobians (depth-guided after the first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
 stand in for the camera and the robot, are not timed. With ``--run`` a trained run is timed;
 otherwise a field of the default configuration with untrained weights (the same cost).
 
     PYTHONPATH=. python benchmarks/bench_control.py [--run RUN] [--points 200] [--threads 1] [--tracking lk|lk-plain]
-        [--refine-levels N]
+        [--refine-levels N] [--serial-encode]
 
 Prints one JSON object naming the machine and its load average.
 """
@@ -23,6 +24,7 @@ import os
 import statistics
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -32,7 +34,7 @@ import torch  # noqa: E402
 
 from bench_inference import default_model  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import MASK_PYRAMID_LEVELS, Reference, Views, locate  # noqa: E402
+from njf_model.closed_loop import MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Reference, Views, locate  # noqa: E402
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -47,6 +49,8 @@ def main() -> None:
     parser.add_argument("--tracking", choices=("lk", "lk-plain"), default="lk")
     parser.add_argument("--refine-levels", type=int, default=MASK_PYRAMID_LEVELS,
                         help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
+    parser.add_argument("--serial-encode", dest="overlap_encode", action="store_false", default=OVERLAP_ENCODE,
+                        help="encode after locating the points, not beside it")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96, box_centre_m=(0.0, 0.0, 0.0))
@@ -67,22 +71,29 @@ def main() -> None:
                           masks=np.ones((1, height, width), np.float32) if args.tracking == "lk" else None)
     u = np.zeros(len(model.command_names))
     times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
+    encoder = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(args.threads,))
     for step in range(args.steps + 1):
         image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
         start = time.perf_counter()
+        encoding = encoder.submit(controller.encode, image, u) if args.overlap_encode else None
         locate(reference, 0, frame[..., 0], views, levels=args.refine_levels)
         t_track = time.perf_counter() - start
-        out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u)
+        encoded = encoding.result() if encoding is not None else None
+        t_ready = time.perf_counter() - start
+        out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u,
+                              encoded=encoded)
         if step == 0:
             continue  # the first step renders every ray coarse-to-fine; later ones are depth-guided
         times["track"].append(t_track)
         for name, seconds in out.timings_s.items():
             times[name].append(seconds)
-        times["total"].append(t_track + sum(out.timings_s.values()))
+        ready = t_ready if encoded is not None else t_track + out.timings_s["encode"]
+        times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
+    encoder.shutdown()
     median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
                       "threads": args.threads, "tracking": args.tracking,
-                      "refine_levels": args.refine_levels,
+                      "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
                       "resolution": [width, height], "track_resolution": [tw, th],
                       "points": args.points, "run": str(args.run) if args.run else None,
                       "median_ms": median_ms, "loop_hz": 1000.0 / median_ms["total"],

@@ -3,11 +3,12 @@ on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
         [--scenario clean] [--track-scale S] [--max-advance N] [--targets 2d|3d] [--set NAME=VALUE]
-        [--no-baseline] [--tracking lk|lk-plain] [--refine-levels N]
+        [--no-baseline] [--tracking lk|lk-plain] [--refine-levels N] [--serial-encode]
 
 One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame,
 refined on the pixels the run's field shows as robot, as `njf eval-control` runs it; ``--tracking
-lk-plain`` without the refinement; ``--refine-levels`` sets over how many scales it refines);
+lk-plain`` without the refinement; ``--refine-levels`` sets over how many scales it refines;
+``--serial-encode`` encodes each frame after its points are located, not beside it);
 ``--track-scale`` overrides the task's tracking resolution (its ``track_scale``, else 2.5 times the
 run's), ``--max-advance`` the task's ``max_advance`` (the most reference steps advanced on one
 frame), ``--targets`` the task's targets (image points or the reference points lifted to the world),
@@ -28,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import MASK_PYRAMID_LEVELS, SCENARIOS, TARGET_KINDS  # noqa: E402
+from njf_model.closed_loop import MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, SCENARIOS, TARGET_KINDS  # noqa: E402
 from njf_model.control_eval import control  # noqa: E402
 
 
@@ -47,6 +48,8 @@ def main() -> None:
                         help="the loop's tracker, or Lucas-Kanade without its weighted refinement")
     parser.add_argument("--refine-levels", type=int, default=MASK_PYRAMID_LEVELS,
                         help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
+    parser.add_argument("--serial-encode", dest="overlap_encode", action="store_false", default=OVERLAP_ENCODE,
+                        help="encode each frame after its points are located, not beside it")
     args = parser.parse_args()
     params = parse_params(args.set)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -55,14 +58,15 @@ def main() -> None:
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking=args.tracking,
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
-                              max_advance=args.max_advance, targets=args.targets, refine_levels=args.refine_levels)
+                              max_advance=args.max_advance, targets=args.targets, refine_levels=args.refine_levels,
+                              overlap_encode=args.overlap_encode)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
             print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
               "seeds": seeds, "tracking": args.tracking,
-              "refine_levels": args.refine_levels,
+              "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
               "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "track_resolution": document["track_resolution"],
               "params": params.to_json(),
