@@ -315,17 +315,50 @@ def _channel_groups(features: list[int], c: FieldConfig) -> list[int]:
     return features + ([1] if c.depth_prior else [])
 
 
+def _bilinear_corners(x: Tensor, y: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """The four feature pixels around each point (x, y: (B, N), in feature pixels, centres at
+    integers) as flat row indices into the batch's (B·height·width) pixels, and their bilinear
+    weights; (B·N, 4) each. A corner outside the map, or a point that is not finite, has weight 0
+    (the map is zero outside, as grid_sample's zeros padding)."""
+    batch = x.shape[0]
+    finite = torch.isfinite(x) & torch.isfinite(y)
+    # clamped a little outside the map: far-off points floor to indices that still fit a long
+    x = torch.where(finite, x, -2.0).clamp(-2.0, width + 1.0)
+    y = torch.where(finite, y, -2.0).clamp(-2.0, height + 1.0)
+    left, top = x.floor(), y.floor()
+    right_share, bottom_share = x - left, y - top
+    left, top = left.long(), top.long()
+    first_row = (torch.arange(batch, device=x.device) * (height * width))[:, None]
+    indices, weights = [], []
+    for dx, dy, weight in ((0, 0, (1 - right_share) * (1 - bottom_share)), (1, 0, right_share * (1 - bottom_share)),
+                           (0, 1, (1 - right_share) * bottom_share), (1, 1, right_share * bottom_share)):
+        column, row = left + dx, top + dy
+        inside = (column >= 0) & (column < width) & (row >= 0) & (row < height)
+        indices.append(torch.where(inside, first_row + row * width + column, 0))
+        weights.append(torch.where(inside, weight, 0.0))
+    return torch.stack(indices, -1).reshape(-1, 4), torch.stack(weights, -1).reshape(-1, 4)
+
+
 def _sample_volume(volume: Tensor, encoding: Encoding, camera_points: Tensor) -> Tensor:
-    """A feature volume of the input view, bilinearly, at the points' projections into it (zeros outside)."""
+    """A feature volume of the input view, bilinearly, at the points' projections into it (zeros outside).
+
+    The lookup is a weighted sum of each point's four nearest feature pixels (F.embedding_bag over
+    the volume's pixels as rows of channels). It equals grid_sample(align_corners=False, zeros
+    padding), and on a channels-last volume (as :meth:`NeuralJacobianField.encode` makes them) its
+    backward adds whole rows of channels where grid_sample's scatters channel by channel: a
+    training step's two lookups, forward and back, take about half the time."""
     K = encoding.K
     z = camera_points[..., 2].clamp(min=1e-4)
     x = camera_points[..., 0] / z * K[:, None, 0, 0] + K[:, None, 0, 2]
     y = camera_points[..., 1] / z * K[:, None, 1, 1] + K[:, None, 1, 2]
-    width, height = encoding.image_size
-    # Pixel centres at integers; align_corners=False maps the image's outer edges to +-1.
-    grid = torch.stack([(x + 0.5) / width * 2 - 1, (y + 0.5) / height * 2 - 1], dim=-1)[:, :, None, :]
-    sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    # (B, C, N) -> (B, N, C) as views. squeeze rather than [..., 0], and callers split the channels
-    # rather than slice them: a select or a slice makes autograd fill and copy a zero gradient of the
-    # whole sampled volume, split's backward is one cat.
-    return sampled.squeeze(-1).transpose(1, 2)
+    batch, channels, height, width = volume.shape
+    image_width, image_height = encoding.image_size
+    # Image pixel centres at integers; the map covers the image edge to edge, so an image pixel
+    # edge at -0.5 is the map's edge at -0.5 too.
+    indices, weights = _bilinear_corners((x + 0.5) * (width / image_width) - 0.5,
+                                         (y + 0.5) * (height / image_height) - 0.5, width, height)
+    rows = volume.permute(0, 2, 3, 1).reshape(batch * height * width, channels)  # a view when channels-last
+    sampled = F.embedding_bag(indices, rows, per_sample_weights=weights.to(rows.dtype), mode="sum")
+    # callers split the channels rather than slice them: a select or a slice makes autograd fill and
+    # copy a zero gradient of the whole sampled volume, split's backward is one cat.
+    return sampled.reshape(batch, -1, channels)

@@ -45,6 +45,41 @@ def metrics(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_the_feature_lookup_is_grid_samples_bilinear_with_zeros_outside(channels_last: bool) -> None:
+    from types import SimpleNamespace
+
+    import torch.nn.functional as F
+
+    from njf_model.field import _sample_volume
+
+    generator = torch.Generator().manual_seed(0)
+    volume = torch.randn(2, 5, 12, 16, generator=generator)
+    if channels_last:
+        volume = volume.contiguous(memory_format=torch.channels_last)
+    volume.requires_grad_(True)
+    K = torch.tensor([[40.0, 0.0, 31.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
+    encoding = SimpleNamespace(K=K, image_size=(64, 48))
+    # points over the image and past its edges, one not finite
+    points = torch.rand(2, 300, 3, generator=generator) * torch.tensor([1.8, 1.4, 0.5]) - torch.tensor([0.9, 0.7, -0.8])
+    points[1, 7] = torch.nan
+    sampled = _sample_volume(volume, encoding, points)
+    z = points[..., 2]
+    x, y = points[..., 0] / z * 40.0 + 31.5, points[..., 1] / z * 40.0 + 23.5
+    grid = torch.stack([(x + 0.5) / 64 * 2 - 1, (y + 0.5) / 48 * 2 - 1], -1)[:, :, None]
+    expected = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0]
+    expected = expected.transpose(1, 2)
+    finite = torch.isfinite(points).all(-1)
+    outside = (grid.abs() > 1.2).any(-1)[..., 0]
+    assert outside.sum() > 10 and (~outside & finite).sum() > 100  # both kinds are tested
+    torch.testing.assert_close(sampled[finite], expected[finite], atol=1e-5, rtol=1e-5)
+    assert torch.equal(sampled[~finite], torch.zeros_like(sampled[~finite]))
+    weights = torch.randn(sampled.shape, generator=generator)
+    (ours,) = torch.autograd.grad((sampled[finite] * weights[finite]).sum(), volume)
+    (theirs,) = torch.autograd.grad((expected[finite] * weights[finite]).sum(), volume)
+    torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
+
+
 def test_flow_renderer_gives_the_projected_motion_of_a_known_field() -> None:
     K = torch.tensor([[[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]]])
     pose = torch.eye(4)[None]
