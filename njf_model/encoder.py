@@ -19,6 +19,20 @@ from njf_model.shapes import Float, Tensor, UInt8, shaped
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.25
 
 
+def pixelwise(maps: Float[Tensor, "B C h w"], weight: Float[Tensor, "O C"], bias: Tensor | None = None
+              ) -> Float[Tensor, "B h w O"]:
+    """A 1x1 convolution of the maps as one matrix product over their pixels, returned pixel by
+    pixel (B, h, w, O); ``.permute(0, 3, 1, 2)`` views it as channels-last maps.
+
+    The encoder's maps are channels-last (the image comes in pixel by pixel), so their pixels are
+    already rows and nothing is copied. A 1x1 convolution copied them into its own layout and
+    handed on maps that bilinear upsampling reads about fifteen times slower than channels-last
+    ones (measured: 1.4 against 0.08 ms for one 64-channel map at 1/2 of 128x96, one thread)."""
+    batch, channels, height, width = maps.shape
+    rows = F.linear(maps.permute(0, 2, 3, 1).reshape(-1, channels), weight, bias)
+    return rows.reshape(batch, height, width, -1)
+
+
 def _block(channels_in: int, channels_out: int, stride: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(channels_in, channels_out, 3, stride=stride, padding=1, bias=False),
@@ -120,8 +134,9 @@ class ImageEncoder(nn.Module):
         # their channels at half resolution (there, the mix's backward alone took a tenth of a
         # training step).
         size = levels[0].shape[-2:]
-        weights = self.mix.weight.split([level.shape[1] for level in levels], dim=1)
-        mixed = F.conv2d(levels[0], weights[0], self.mix.bias)
+        weights = self.mix.weight.flatten(1).split([level.shape[1] for level in levels], dim=1)
+        mixed = pixelwise(levels[0], weights[0], self.mix.bias).permute(0, 3, 1, 2)
         for level, weight in zip(levels[1:], weights[1:]):
-            mixed = mixed + F.interpolate(F.conv2d(level, weight), size=size, mode="bilinear", align_corners=False)
+            mixed = mixed + F.interpolate(pixelwise(level, weight).permute(0, 3, 1, 2), size=size, mode="bilinear",
+                                          align_corners=False)
         return self.refine(mixed)

@@ -38,7 +38,7 @@ from torch import nn
 from njf_model.cameras import to_camera
 from njf_model.config import ModelConfig
 from njf_model.crop import crop_to_box, resample
-from njf_model.encoder import ImageEncoder
+from njf_model.encoder import ImageEncoder, pixelwise
 from njf_model.shapes import Float, Tensor, UInt8, shaped
 
 
@@ -91,7 +91,7 @@ class Encoding:
 
     features: Float[Tensor, "B F h w"]
     depth: Float[Tensor, "B 1 h w"] | None  # the volume's last channel: the per-pixel depth estimate (m)
-    jacobian_features: Float[Tensor, "B G h w"] | None  # the surface Jacobian's own projection of the features
+    jacobian_features: Float[Tensor, "B G h w"] | None  # the encoder's features, which the surface Jacobian projects
     K: Float[Tensor, "B 3 3"]  # of the encoded image: the crop's when the input was cropped
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
@@ -177,19 +177,36 @@ class NeuralJacobianField(nn.Module):
             images, K, crop_grid = crop_to_box(images, K, world_from_camera, torch.tensor(self.config.box_low_m),
                                                torch.tensor(self.config.box_high_m), size)
         features = self.encoder(images)
-        volume = self.feature_input(features)
-        if self.config.feature_skip:
-            volume = torch.cat([volume, self.feature_skip(features)], dim=1)
-        depth = None
-        if self.config.depth_prior:
-            c = self.config
-            volume = torch.cat([volume, c.near_m + (c.far_m - c.near_m) * torch.sigmoid(self.depth_head(features))], 1)
-            depth = volume[:, -1:]
-        jacobian_features = None
-        if self.config.jacobian == "surface":
-            jacobian_features = self.jacobian_network.feature_input(features)
-            if depth is not None:  # one lookup serves the Jacobian's features and the depth estimate
-                jacobian_features = torch.cat([jacobian_features, depth], 1)
+        c = self.config
+        # The density MLP's 1x1 projections of the features (and the depth estimate's) are one product
+        # over the feature map's pixels, made here once, since far more sample points than pixels
+        # read them. The encoder's maps are channels-last (the image comes in pixel by pixel), so
+        # their pixels are already rows, and the volumes come out channels-last, the layout
+        # _sample_volume reads fastest. The surface Jacobian is read at one point per ray, far fewer
+        # than the pixels: it samples the features themselves and projects them there
+        # (query_jacobian; sampling and projecting commute).
+        layers = {"volume": self.feature_input}
+        if c.feature_skip:
+            layers["skip"] = self.feature_skip
+        if c.depth_prior:
+            layers["depth"] = self.depth_head
+        projected = pixelwise(features, torch.cat([layer.weight.flatten(1) for layer in layers.values()]))
+        parts = dict(zip(layers, projected.split([layer.out_channels for layer in layers.values()], -1)))
+        volume = [parts["volume"]] + ([parts["skip"]] if c.feature_skip else [])
+        jacobian_features = [features.permute(0, 2, 3, 1)] if c.jacobian == "surface" else None
+        if c.depth_prior:
+            depth_m = c.near_m + (c.far_m - c.near_m) * torch.sigmoid(parts["depth"] + self.depth_head.bias)
+            volume.append(depth_m)
+            if jacobian_features is not None:  # one lookup serves the Jacobian's features and the depth estimate
+                jacobian_features.append(depth_m)
+
+        def maps(channels: list[Tensor]) -> Tensor:
+            """(B, h, w, C) pieces joined as a (B, C, h, w) view of channels-last memory."""
+            return (torch.cat(channels, -1) if len(channels) > 1 else channels[0]).permute(0, 3, 1, 2)
+
+        volume = maps(volume)
+        depth = volume[:, -1:] if c.depth_prior else None
+        jacobian_features = maps(jacobian_features) if jacobian_features is not None else None
         return Encoding(volume, depth, jacobian_features, K, world_from_camera, (images.shape[2], images.shape[1]),
                         crop_grid, command_features)
 
@@ -236,8 +253,8 @@ class NeuralJacobianField(nn.Module):
         sampled = _sample_volume(encoding.jacobian_features, encoding, camera_points)
         first = self.jacobian_network.point_input(positional_encoding(self._centred(points, camera_points),
                                                                       c.frequencies))
-        groups = sampled.split(_channel_groups([c.jacobian_hidden], c), -1)
-        first = first + groups[0]
+        groups = sampled.split(_channel_groups([c.feature_dim], c), -1)
+        first = first + F.linear(groups[0], self.jacobian_network.feature_input.weight.flatten(1))
         if c.depth_prior:
             first = first + self.jacobian_network.offset_input(self._offset_encoding(camera_points, groups[-1]))
         if encoding.command_features is not None:
@@ -281,7 +298,7 @@ class SurfaceJacobian(nn.Module):
         super().__init__()
         width = config.jacobian_hidden
         self.point_input = nn.Linear(encoded, width)
-        self.feature_input = nn.Conv2d(config.feature_dim, width, 1, bias=False)  # applied at encode time
+        self.feature_input = nn.Conv2d(config.feature_dim, width, 1, bias=False)  # applied to the sampled features
         if config.depth_prior:
             self.offset_input = nn.Linear(1 + 2 * config.frequencies, width)
         if config.command_input:

@@ -80,6 +80,28 @@ def test_the_feature_lookup_is_grid_samples_bilinear_with_zeros_outside(channels
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
 
 
+def test_the_encoded_volumes_are_the_1x1_projections_of_the_features_and_the_depth_estimate() -> None:
+    import torch.nn.functional as F
+
+    from njf_model.field import FieldConfig, NeuralJacobianField
+
+    torch.manual_seed(0)
+    field = NeuralJacobianField(FieldConfig(n_commands=2, near_m=0.3, far_m=1.5))
+    seen = {}
+    field.encoder.register_forward_hook(lambda module, inputs, output: seen.__setitem__("features", output))
+    images = torch.randint(0, 256, (2, 48, 64, 3), dtype=torch.uint8)
+    K = torch.tensor([[40.0, 0.0, 31.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
+    with torch.no_grad():
+        encoding = field.encode(images, K, torch.eye(4).repeat(2, 1, 1))
+        features = seen["features"]
+        depth = 0.3 + 1.2 * torch.sigmoid(F.conv2d(features, field.depth_head.weight, field.depth_head.bias))
+    expected = torch.cat([F.conv2d(features, field.feature_input.weight), depth], 1)
+    torch.testing.assert_close(encoding.features, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(encoding.depth, depth)
+    # the surface Jacobian samples the features themselves (and the estimate) and projects them per point
+    torch.testing.assert_close(encoding.jacobian_features, torch.cat([features, depth], 1))
+
+
 def test_flow_renderer_gives_the_projected_motion_of_a_known_field() -> None:
     K = torch.tensor([[[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]]])
     pose = torch.eye(4)[None]
