@@ -71,25 +71,24 @@ def main() -> None:
                           masks=np.ones((1, height, width), np.float32) if args.tracking == "lk" else None)
     u = np.zeros(len(model.command_names))
     times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
-    encoder = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(args.threads,))
-    for step in range(args.steps + 1):
-        image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
-        start = time.perf_counter()
-        encoding = encoder.submit(controller.encode, image, u) if args.overlap_encode else None
-        locate(reference, 0, frame[..., 0], views, levels=args.refine_levels)
-        t_track = time.perf_counter() - start
-        encoded = encoding.result() if encoding is not None else None
-        t_ready = time.perf_counter() - start
-        out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u,
-                              encoded=encoded)
-        if step == 0:
-            continue  # the first step renders every ray coarse-to-fine; later ones are depth-guided
-        times["track"].append(t_track)
-        for name, seconds in out.timings_s.items():
-            times[name].append(seconds)
-        ready = t_ready if encoded is not None else t_track + out.timings_s["encode"]
-        times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
-    encoder.shutdown()
+    with ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(args.threads,)) as encoder:
+        for step in range(args.steps + 1):
+            image = rng.integers(0, 256, (*model.input_resolution[::-1], 3), dtype=np.uint8)
+            start = time.perf_counter()
+            encoding = encoder.submit(controller.encode, image, u) if args.overlap_encode else None
+            locate(reference, 0, frame[..., 0], views, levels=args.refine_levels)
+            t_track = time.perf_counter() - start
+            encoded = encoding.result() if encoding is not None else None
+            t_ready = time.perf_counter() - start
+            out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u,
+                                  encoded=encoded)
+            if step == 0:
+                continue  # the first step renders every ray coarse-to-fine; later ones are depth-guided
+            times["track"].append(t_track)
+            for name, seconds in out.timings_s.items():
+                times[name].append(seconds)
+            ready = t_ready if encoded is not None else t_track + out.timings_s["encode"]
+            times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
     median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
                       "threads": args.threads, "tracking": args.tracking,

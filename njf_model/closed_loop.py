@@ -672,9 +672,10 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             step, rgb = result.steps, world.frame()
             # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
             truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
+            image = views.input_image(rgb) if njf is not None else None  # untimed in both orders
             start = time.perf_counter()
             if encoder is not None and encoding is None:
-                encoding = encoder.submit(njf.encode, views.input_image(rgb), u)
+                encoding = encoder.submit(njf.encode, image, u)
             live_gray = views.track_gray(rgb)
             points, visible = (truth if tracking == "oracle"
                                else locate(reference, k, live_gray, views, prior=prior, levels=refine_levels))
@@ -737,13 +738,14 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
                 times["total"].append(t_track + times["solve"][-1])
             else:
                 goal = targets if task.targets == "2d" else reference.world_points[:, k]
-                if encoding is not None:
-                    out = njf.step(None, points, goal, visible, u, encoded=encoding.result())
-                else:
-                    out = njf.step(views.input_image(rgb), points, goal, visible, u)
+                out = njf.step(image, points, goal, visible, u,
+                               encoded=encoding.result() if encoding is not None else None)
                 for name, seconds in out.timings_s.items():
                     times[name].append(seconds)
-                ready = t_ready if encoding is not None else t_track + out.timings_s["encode"]
+                # overlapped: until the frame was both tracked and encoded; an encoding kept from an
+                # earlier pass over the same frame counts in full, as if it had started with this one
+                ready = max(t_ready, out.timings_s["encode"]) if encoding is not None \
+                    else t_track + out.timings_s["encode"]
                 times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
                 du = out.du
                 result.corrected_steps += int(out.corrected)

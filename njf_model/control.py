@@ -283,9 +283,10 @@ class StepResult:
 class JacobianController:
     """One camera's controller over a :class:`~njf_model.inference.TrainedModel`.
 
-    ``step`` takes the frame at the model's resolution with the camera (K scaled to it), the
-    tracked points (N, 2) in its pixels, their targets ((N, 2) pixels or (N, 3) world metres), a
-    visibility mask and the current normalised command u (n,); it returns the δu to send."""
+    ``step`` takes the frame at the model's resolution with the camera (K scaled to it), or the
+    frame already encoded (:meth:`encode`, ``encoded=``), the tracked points (N, 2) in its pixels,
+    their targets ((N, 2) pixels or (N, 3) world metres), a visibility mask and the current
+    normalised command u (n,); it returns the δu to send."""
 
     def __init__(self, model, K, world_from_camera, params: ControlParams = ControlParams()):
         self.model, self.params = model, params

@@ -5,7 +5,8 @@ Per controller and scenario: final marker error (mean over the sim's markers, mm
 reference's last frame), the tip's, the fingertips' (markers named fingertip_*; none: null), joint
 error (degrees, hinge channels), command error (mean |u - u_ref|, normalised), the marker error at
 every reference step when the loop advanced past it, steps taken and why it stopped, and the loop
-rate (median latency of tracking, encoding, rendering and solving; Hz of their sum). Also a plot
+rate (median latency of tracking, encoding, rendering and solving, and of the whole step, whose
+encode runs beside its tracking; Hz of that). Also a plot
 of the marker error over the steps (as Fig. 4e) and a contact sheet of the NJF run.
 """
 

@@ -91,7 +91,9 @@ class Encoding:
 
     features: Float[Tensor, "B F h w"]
     depth: Float[Tensor, "B 1 h w"] | None  # the volume's last channel: the per-pixel depth estimate (m)
-    jacobian_features: Float[Tensor, "B G h w"] | None  # the encoder's features, which the surface Jacobian projects
+    # the encoder's own features (with the depth estimate as the last channel, when the field has one):
+    # the surface Jacobian samples them and projects them per point
+    jacobian_features: Float[Tensor, "B G h w"] | None
     K: Float[Tensor, "B 3 3"]  # of the encoded image: the crop's when the input was cropped
     world_from_camera: Float[Tensor, "B 4 4"]
     image_size: tuple[int, int]  # (width, height) of the input image
@@ -201,7 +203,8 @@ class NeuralJacobianField(nn.Module):
                 jacobian_features.append(depth_m)
 
         def maps(channels: list[Tensor]) -> Tensor:
-            """(B, h, w, C) pieces joined as a (B, C, h, w) view of channels-last memory."""
+            """(B, h, w, C) pieces joined and viewed as (B, C, h, w) maps: channels-last in memory when
+            joined, or when the one piece is (the encoder's features are as their maps are)."""
             return (torch.cat(channels, -1) if len(channels) > 1 else channels[0]).permute(0, 3, 1, 2)
 
         volume = maps(volume)
@@ -378,4 +381,4 @@ def _sample_volume(volume: Tensor, encoding: Encoding, camera_points: Tensor) ->
     sampled = F.embedding_bag(indices, rows, per_sample_weights=weights.to(rows.dtype), mode="sum")
     # callers split the channels rather than slice them: a select or a slice makes autograd fill and
     # copy a zero gradient of the whole sampled volume, split's backward is one cat.
-    return sampled.reshape(batch, -1, channels)
+    return sampled.reshape(batch, camera_points.shape[1], channels)

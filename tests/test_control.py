@@ -687,14 +687,33 @@ def test_encoding_beside_the_tracker_sends_the_same_commands_as_one_after_the_ot
                                                                                   capsys) -> None:
     from njf_model.control_eval import control
 
+    import threading
+
+    from njf_model.control import JacobianController
+
     dataset, run = finger_run
     task = str(write_task(tmp_path, max_steps=4))
-    loops = {}
+    loops, encodes = {}, []
+    original = JacobianController.encode
+
+    def watched(self, image, u):  # where each frame was encoded, and whether autograd was off there
+        encoded = original(self, image, u)
+        encodes.append((threading.current_thread() is threading.main_thread(), encoded.encoding.features.requires_grad))
+        return encoded
+
     for overlap in (True, False):
-        document, pictures = control(run, task, dataset=dataset, controllers=("njf",), overlap_encode=overlap)
+        encodes.clear()
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(JacobianController, "encode", watched)
+            document, pictures = control(run, task, dataset=dataset, controllers=("njf",), overlap_encode=overlap)
         assert document["overlap_encode"] is overlap
         result = pictures["clean"]["njf"]
-        assert result.steps >= 1 and result.timings_ms["encode"] > 0
+        assert result.steps >= 2 and result.timings_ms["encode"] > 0
+        assert {main for main, _ in encodes} == {not overlap} and not any(grad for _, grad in encodes)
+        # a frame taken again without a command sent (the next reference step from it) keeps its encoding
+        passes = [t["step"] for t in result.trace]
+        assert len(passes) > len(set(passes))  # the task advances from a frame at least once
+        assert len(encodes) == (len(set(passes)) if overlap else result.steps)
         loops[overlap] = (result.final_command, [t["rms_px"] for t in result.trace])
     np.testing.assert_array_equal(loops[True][0], loops[False][0])
     assert loops[True][1] == loops[False][1]

@@ -45,8 +45,8 @@ def metrics(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.parametrize("channels_last", [False, True])
-def test_the_feature_lookup_is_grid_samples_bilinear_with_zeros_outside(channels_last: bool) -> None:
+@pytest.mark.parametrize("layout", ["plain", "channels_last", "channel_slice"])
+def test_the_feature_lookup_is_grid_samples_bilinear_with_zeros_outside(layout: str) -> None:
     from types import SimpleNamespace
 
     import torch.nn.functional as F
@@ -54,20 +54,21 @@ def test_the_feature_lookup_is_grid_samples_bilinear_with_zeros_outside(channels
     from njf_model.field import _sample_volume
 
     generator = torch.Generator().manual_seed(0)
-    volume = torch.randn(2, 5, 12, 16, generator=generator)
-    if channels_last:
+    volume = torch.randn(2, 8, 12, 16, generator=generator)
+    if layout != "plain":
         volume = volume.contiguous(memory_format=torch.channels_last)
     volume.requires_grad_(True)
+    looked_up = volume[:, 1:6] if layout == "channel_slice" else volume  # as encoding.depth is a slice
     K = torch.tensor([[40.0, 0.0, 31.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
     encoding = SimpleNamespace(K=K, image_size=(64, 48))
     # points over the image and past its edges, one not finite
     points = torch.rand(2, 300, 3, generator=generator) * torch.tensor([1.8, 1.4, 0.5]) - torch.tensor([0.9, 0.7, -0.8])
     points[1, 7] = torch.nan
-    sampled = _sample_volume(volume, encoding, points)
+    sampled = _sample_volume(looked_up, encoding, points)
     z = points[..., 2]
     x, y = points[..., 0] / z * 40.0 + 31.5, points[..., 1] / z * 40.0 + 23.5
     grid = torch.stack([(x + 0.5) / 64 * 2 - 1, (y + 0.5) / 48 * 2 - 1], -1)[:, :, None]
-    expected = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0]
+    expected = F.grid_sample(looked_up, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0]
     expected = expected.transpose(1, 2)
     finite = torch.isfinite(points).all(-1)
     outside = (grid.abs() > 1.2).any(-1)[..., 0]
@@ -80,26 +81,53 @@ def test_the_feature_lookup_is_grid_samples_bilinear_with_zeros_outside(channels
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
 
 
-def test_the_encoded_volumes_are_the_1x1_projections_of_the_features_and_the_depth_estimate() -> None:
+@pytest.mark.parametrize("depth_prior, feature_skip", [(True, False), (False, True)])
+def test_the_encoded_volumes_and_the_jacobian_are_the_1x1_projections_of_the_features(depth_prior: bool,
+                                                                                      feature_skip: bool) -> None:
     import torch.nn.functional as F
 
-    from njf_model.field import FieldConfig, NeuralJacobianField
+    from njf_model.cameras import to_camera
+    from njf_model.field import FieldConfig, NeuralJacobianField, positional_encoding
 
     torch.manual_seed(0)
-    field = NeuralJacobianField(FieldConfig(n_commands=2, near_m=0.3, far_m=1.5))
+    field = NeuralJacobianField(FieldConfig(n_commands=2, near_m=0.3, far_m=1.5, depth_prior=depth_prior,
+                                            feature_skip=feature_skip))
+    torch.nn.init.normal_(field.jacobian_network.output.weight, std=0.1)  # it starts at "nothing moves"
     seen = {}
     field.encoder.register_forward_hook(lambda module, inputs, output: seen.__setitem__("features", output))
     images = torch.randint(0, 256, (2, 48, 64, 3), dtype=torch.uint8)
     K = torch.tensor([[40.0, 0.0, 31.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
+    pose = torch.eye(4).repeat(2, 1, 1)
+    points = torch.rand(2, 50, 3) * torch.tensor([0.6, 0.4, 1.0]) + torch.tensor([-0.3, -0.2, 0.4])
     with torch.no_grad():
-        encoding = field.encode(images, K, torch.eye(4).repeat(2, 1, 1))
+        encoding = field.encode(images, K, pose)
+        jacobian = field.query_jacobian(encoding, points)
         features = seen["features"]
-        depth = 0.3 + 1.2 * torch.sigmoid(F.conv2d(features, field.depth_head.weight, field.depth_head.bias))
-    expected = torch.cat([F.conv2d(features, field.feature_input.weight), depth], 1)
-    torch.testing.assert_close(encoding.features, expected, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(encoding.depth, depth)
-    # the surface Jacobian samples the features themselves (and the estimate) and projects them per point
-    torch.testing.assert_close(encoding.jacobian_features, torch.cat([features, depth], 1))
+        # the field as 1x1 convolutions of the feature maps, each sampled with grid_sample
+        maps = [F.conv2d(features, field.feature_input.weight)]
+        if feature_skip:
+            maps.append(F.conv2d(features, field.feature_skip.weight))
+        jacobian_maps = [F.conv2d(features, field.jacobian_network.feature_input.weight)]
+        if depth_prior:
+            depth = 0.3 + 1.2 * torch.sigmoid(F.conv2d(features, field.depth_head.weight, field.depth_head.bias))
+            maps.append(depth)
+            jacobian_maps.append(depth)
+        camera_points = to_camera(points, pose)
+        x = camera_points[..., 0] / camera_points[..., 2] * 40.0 + 31.5
+        y = camera_points[..., 1] / camera_points[..., 2] * 40.0 + 23.5
+        grid = torch.stack([(x + 0.5) / 64 * 2 - 1, (y + 0.5) / 48 * 2 - 1], -1)[:, :, None]
+        sampled = F.grid_sample(torch.cat(jacobian_maps, 1), grid, align_corners=False)[..., 0].transpose(1, 2)
+        network, hidden = field.jacobian_network, field.config.jacobian_hidden
+        first = network.point_input(positional_encoding(field._centred(points, camera_points), field.config.frequencies))
+        first = first + sampled[..., :hidden]
+        if depth_prior:
+            first = first + network.offset_input(field._offset_encoding(camera_points, sampled[..., -1:]))
+        expected = network(first).unflatten(-1, (3, 2)) * field.config.jacobian_scale_m
+    torch.testing.assert_close(encoding.features, torch.cat(maps, 1), atol=1e-5, rtol=1e-5)
+    if depth_prior:
+        torch.testing.assert_close(encoding.depth, depth)
+    assert expected.abs().max() > 0
+    torch.testing.assert_close(jacobian, expected, atol=1e-6, rtol=1e-4)
 
 
 def test_flow_renderer_gives_the_projected_motion_of_a_known_field() -> None:
