@@ -34,7 +34,8 @@ import torch  # noqa: E402
 
 from bench_inference import default_model  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Reference, Views, locate  # noqa: E402
+from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Reference, Views, locate,  # noqa: E402
+                                   step_latency_s)
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -87,8 +88,7 @@ def main() -> None:
             times["track"].append(t_track)
             for name, seconds in out.timings_s.items():
                 times[name].append(seconds)
-            ready = t_ready if encoded is not None else t_track + out.timings_s["encode"]
-            times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
+            times["total"].append(step_latency_s(t_track, t_ready if encoded is not None else None, out.timings_s))
     median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
                       "threads": args.threads, "tracking": args.tracking,

@@ -607,6 +607,15 @@ class LoopResult:
 # only the frame, and on two cores the step's latency becomes the longer of them, not their sum.
 OVERLAP_ENCODE = True
 
+
+def step_latency_s(t_track: float, t_ready: float | None, timings_s: dict) -> float:
+    """One NJF step's latency from its parts: tracked, then encoded, rendered and solved; or, with the
+    encode overlapped (``t_ready``: until the frame was both tracked and encoded), the longer of the
+    two, counting an encode made on an earlier pass over the same frame in full."""
+    ready = t_track + timings_s["encode"] if t_ready is None else max(t_ready, timings_s["encode"])
+    return ready + timings_s["render"] + timings_s["solve"]
+
+
 # "lk": pyramidal Lucas-Kanade refined on the robot's pixels (the reference's masks, where it has them);
 # "lk-plain": pyramidal Lucas-Kanade alone; "oracle": the sim's true positions
 TRACKERS = ("lk", "lk-plain", "oracle")
@@ -672,9 +681,10 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             step, rgb = result.steps, world.frame()
             # Where the points truly are (evaluation, and the oracle tracker's answer), outside the timing.
             truth = reference.truth.locate(k, world, views.model_size) if reference.truth is not None else None
-            image = views.input_image(rgb) if njf is not None else None  # untimed in both orders
+            # a new frame to encode beside the tracker (its resize untimed, as in the serial order)
+            image = views.input_image(rgb) if encoder is not None and encoding is None else None
             start = time.perf_counter()
-            if encoder is not None and encoding is None:
+            if image is not None:
                 encoding = encoder.submit(njf.encode, image, u)
             live_gray = views.track_gray(rgb)
             points, visible = (truth if tracking == "oracle"
@@ -738,15 +748,14 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
                 times["total"].append(t_track + times["solve"][-1])
             else:
                 goal = targets if task.targets == "2d" else reference.world_points[:, k]
-                out = njf.step(image, points, goal, visible, u,
-                               encoded=encoding.result() if encoding is not None else None)
+                if encoding is not None:
+                    out = njf.step(None, points, goal, visible, u, encoded=encoding.result())
+                else:
+                    out = njf.step(views.input_image(rgb), points, goal, visible, u)
                 for name, seconds in out.timings_s.items():
                     times[name].append(seconds)
-                # overlapped: until the frame was both tracked and encoded; an encoding kept from an
-                # earlier pass over the same frame counts in full, as if it had started with this one
-                ready = max(t_ready, out.timings_s["encode"]) if encoding is not None \
-                    else t_track + out.timings_s["encode"]
-                times["total"].append(ready + out.timings_s["render"] + out.timings_s["solve"])
+                times["total"].append(step_latency_s(t_track, t_ready if encoding is not None else None,
+                                                     out.timings_s))
                 du = out.du
                 result.corrected_steps += int(out.corrected)
             times["track"].append(t_track)

@@ -385,7 +385,8 @@ class JacobianController:
         """One command change; ``encoded``: the frame already encoded (:meth:`encode`; ``image`` may
         then be None), or None to encode ``image`` here."""
         p, timings, corrected, J_model = self.params, {}, False, None
-        encoded = encoded or self.encode(image, u)
+        if encoded is None:
+            encoded = self.encode(image, u)
         encoding, timings["encode"] = encoded.encoding, encoded.seconds
         start = time.perf_counter()
         n = len(points)
