@@ -98,7 +98,7 @@ def main() -> None:
     offset = command_offset(args.offset, [c.name for c in manifest.robot.commands])  # before the slow part
     capture = manifest.cameras[0]
     size = tuple(model.resolution)
-    views = Views(size, (round(size[0] * args.track_scale), round(size[1] * args.track_scale)), model.input_resolution)
+    views = Views.at_scale(size, args.track_scale, model.input_resolution)
     world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
                               capture.height, "clean", 0, reference=True)
     reference = oracle_reference(make_reference(world, task, views, truth=True), world, views)

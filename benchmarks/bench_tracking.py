@@ -69,7 +69,7 @@ def main() -> None:
     capture = manifest.cameras[0]
     size = tuple(int(v) for v in args.resolution.split("x"))
     scale = task.track_scale or args.track_scale
-    views = Views(size, (round(size[0] * scale), round(size[1] * scale)), size)
+    views = Views.at_scale(size, scale, size)
     world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
                               capture.height, "clean", 0, reference=True)
     try:

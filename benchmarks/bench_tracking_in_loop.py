@@ -57,14 +57,12 @@ def main() -> None:
     capture = manifest.cameras[0]
     size = tuple(model.resolution)
     scale = task.track_scale or DEFAULT_TRACK_SCALE
-    views = closed_loop.Views(size, (round(size[0] * scale), round(size[1] * scale)), model.input_resolution)
+    views = closed_loop.Views.at_scale(size, scale, model.input_resolution)
     rig = (manifest.robot.name, task.camera, len(manifest.cameras), capture.width, capture.height)
     filmed = closed_loop.SimWorld.for_task(task, *rig, "clean", args.seed, reference=True)
     try:
         K, pose = closed_loop.model_camera(filmed, model, root)
-        # twice the points the task wants, as `njf eval-control` picks them
-        reference = closed_loop.make_reference(filmed, task, views, seed=args.seed, truth=True, points=2 * task.points)
-        reference = closed_loop.keep_robot_points(reference, model, K, pose, task.points, mask_size=size)
+        reference = closed_loop.tracked_reference(filmed, task, views, model, K, pose, seed=args.seed)
     finally:
         filmed.close()
 

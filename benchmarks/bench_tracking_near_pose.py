@@ -111,7 +111,7 @@ def main() -> None:
     model = TrainedModel.load(args.run) if args.run else None
     size = tuple(model.resolution) if model else tuple(int(v) for v in args.resolution.split("x"))
     scale = task.track_scale or DEFAULT_TRACK_SCALE
-    views = Views(size, (round(size[0] * scale), round(size[1] * scale)), model.input_resolution if model else size)
+    views = Views.at_scale(size, scale, model.input_resolution if model else size)
     world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
                               capture.height, "clean", args.seed, reference=True)
     rng = np.random.default_rng(args.seed)

@@ -236,6 +236,13 @@ class Views:
     track_size: tuple[int, int]
     input_size: tuple[int, int] | None = None  # what the run's encoder takes (TrainedModel.input_resolution)
 
+    @classmethod
+    def at_scale(cls, model_size: tuple[int, int], track_scale: float,
+                 input_size: tuple[int, int] | None = None) -> Views:
+        """The views of a (W, H) model resolution tracked at ``track_scale`` times it."""
+        return cls(tuple(model_size), (round(model_size[0] * track_scale), round(model_size[1] * track_scale)),
+                   input_size)
+
     def input_image(self, rgb):
         """The frame as the run's encoder takes it."""
         return resize_rgb(rgb, self.input_size or self.model_size)
@@ -462,6 +469,17 @@ def keep_robot_points(reference: Reference, model, K, world_from_camera, count: 
     if mask_size is not None:  # around the kept points only: a second encoding of each frame costs less
         kept.masks = render_masks(kept, model, K, world_from_camera, mask_size)
     return kept
+
+
+def tracked_reference(filmed: SimWorld, task: Task, views: Views, model, K, world_from_camera, *,
+                      seed: int = 0, masks: bool = True) -> Reference:
+    """The reference as the loop's tracker takes it: twice the task's points filmed and tracked
+    (:func:`make_reference`, with the truth), the half that the run's field shows on the robot in
+    the most frames kept (:func:`keep_robot_points`), with the field's masks around them unless
+    ``masks`` is False (plain Lucas-Kanade needs none)."""
+    reference = make_reference(filmed, task, views, seed=seed, truth=True, points=2 * task.points)
+    return keep_robot_points(reference, model, K, world_from_camera, task.points,
+                             mask_size=views.model_size if masks else None)
 
 
 def oracle_reference(reference: Reference, world: SimWorld, views: Views) -> Reference:

@@ -24,9 +24,9 @@ import torch
 from njf_data.dataset import Dataset
 from njf_data.errors import NjfError
 from njf_data.jsonio import validate
-from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, OracleError, SimWorld, Views, keep_robot_points,
-                                   lift_reference, load_task, make_reference, model_camera, oracle_reference,
-                                   run_loop)
+from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, OracleError, SimWorld, Views, lift_reference,
+                                   load_task, make_reference, model_camera, oracle_reference, run_loop,
+                                   tracked_reference)
 from njf_model.control import ControlParams
 from njf_model.inference import TrainedModel
 
@@ -100,7 +100,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     camera = camera or task.camera
     size = tuple(model.resolution)
     track_scale = track_scale or task.track_scale or DEFAULT_TRACK_SCALE
-    views = Views(size, (int(round(size[0] * track_scale)), int(round(size[1] * track_scale))), model.input_resolution)
+    views = Views.at_scale(size, track_scale, model.input_resolution)
     document = {"run": str(run), "checkpoint_step": model.step, "dataset": str(dataset_root), "task": task.name,
                 "robot": manifest.robot.name, "camera": camera, "targets": task.targets, "resolution": list(size),
                 "track_resolution": list(views.track_size), "tracking": tracking,
@@ -121,10 +121,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
         K, pose = model_camera(filmed, model, dataset_root)  # the rig does not depend on options or scenario
         if tracking == "oracle":
             reference = oracle_reference(make_reference(filmed, task, views, seed=seed, truth=True), filmed, views)
-        else:  # twice the points the task wants, the half on the robot in the most frames kept
-            reference = make_reference(filmed, task, views, seed=seed, truth=True, points=2 * task.points)
-            reference = keep_robot_points(reference, model, K, pose, task.points,
-                                          mask_size=size if tracking == "lk" else None)
+        else:
+            reference = tracked_reference(filmed, task, views, model, K, pose, seed=seed, masks=tracking == "lk")
         if task.targets == "3d" and reference.world_points is None:  # keep_robot_points has lifted its points
             lift_reference(reference, model, K, pose)
     finally:
