@@ -361,6 +361,20 @@ def _aggregate(records: list[dict], camera_ids: list[str]) -> dict:
     return table
 
 
+def _standard_error_over_samples(records: list[dict], metric: str) -> float | None:
+    """The standard error of the model's mean ``metric`` over the evaluated samples: each sample's
+    images averaged first, since the images of one sample share its pose and move together (the
+    flow error of a sample with large motion is high in every camera). None under two samples."""
+    by_sample: dict = {}
+    for r in records:
+        by_sample.setdefault((r["episode"], r["step"]), []).append(r["values"]["model"][metric])
+    means = [np.nanmean(np.asarray(v, dtype=float)) for v in by_sample.values()
+             if np.isfinite(np.asarray(v, dtype=float)).any()]
+    if len(means) < 2:
+        return None
+    return float(np.std(means, ddof=1) / np.sqrt(len(means)))
+
+
 def _jacobian_summary(records: list[dict], command_names: list[str]) -> dict | None:
     if not records:
         return None
@@ -396,10 +410,16 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
     table = _aggregate(records, evaluator.camera_ids)
     reference = "groundtruth" if evaluator.has_truth else None
 
-    def headline(quantity: str, pixels: str, statistic: str = "") -> float | None:
-        name = (f"depth_{reference or 'captured'}_{pixels}_{statistic}mm" if quantity == "depth"
+    def metric(quantity: str, pixels: str, statistic: str = "") -> str:
+        return (f"depth_{reference or 'captured'}_{pixels}_{statistic}mm" if quantity == "depth"
                 else f"flow_{reference or 'shard'}_{pixels}_px")
-        return table[name]["model"]["overall"]["mean"]
+
+    def headline(quantity: str, pixels: str, statistic: str = "") -> float | None:
+        return table[metric(quantity, pixels, statistic)]["model"]["overall"]["mean"]
+
+    headlines = {"depth_error_robot_mm": ("depth", "robot"), "depth_error_all_mm": ("depth", "all"),
+                 "depth_median_error_robot_mm": ("depth", "robot", "median_"),
+                 "flow_error_robot_px": ("flow", "robot"), "flow_error_all_px": ("flow", "all")}
 
     timing = evaluator.timing
     document = {
@@ -409,9 +429,8 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
         "resolution": list(evaluator.size), "capture_resolution": list(evaluator.capture_size),
         "capture_scale": evaluator.scale, "far_m": model.far, "ground_truth": evaluator.has_truth,
         "sources": evaluator.index["sources"], "headline_reference": reference or "captured depth, shard flow",
-        "depth_error_robot_mm": headline("depth", "robot"), "depth_error_all_mm": headline("depth", "all"),
-        "depth_median_error_robot_mm": headline("depth", "robot", "median_"),
-        "flow_error_robot_px": headline("flow", "robot"), "flow_error_all_px": headline("flow", "all"),
+        **{name: headline(*key) for name, key in headlines.items()},
+        "standard_errors": {name: _standard_error_over_samples(records, metric(*key)) for name, key in headlines.items()},
         "metrics": table, "jacobian": _jacobian_summary(jacobians, model.command_names),
         "occlusion_sweep": evaluator.sweep(samples, options.occlusion_ratios) if options.occlusion_ratios else None,
         "timing": {"encode_ms": 1000 * timing["encode_s"] / max(timing["encodes"], 1),

@@ -28,6 +28,17 @@ def _metric_label(name: str) -> tuple[str, int]:
     return f"{quantity} {reference} {pixels}{statistic} ({unit})", 1 if unit == "mm" else 3
 
 
+def precision_line(document: dict) -> str | None:
+    """How precisely the samples pin the robot-pixel headlines: their standard errors over the
+    samples (None where there are none, as in metrics files written before they were kept)."""
+    errors = document.get("standard_errors") or {}
+    depth, flow = errors.get("depth_error_robot_mm"), errors.get("flow_error_robot_px")
+    if depth is None and flow is None:
+        return None
+    return (f"Standard error over the {document['samples']} samples (each sample's images averaged first): "
+            f"depth robot ± {_number(depth)} mm, flow robot ± {_number(flow)} px.")
+
+
 TABLE_HEADER = ["metric", "model", "input view", "other views", "zero motion", "training mean"]
 
 
@@ -59,6 +70,8 @@ def markdown_report(document: dict) -> str:
              f"Headline (against {d['headline_reference']}): depth {_number(d['depth_error_all_mm'])} mm all / "
              f"{_number(d['depth_error_robot_mm'])} mm robot (median {_number(d.get('depth_median_error_robot_mm'))}); flow {_number(d['flow_error_all_px'])} px all / "
              f"{_number(d['flow_error_robot_px'])} px robot.", ""]
+    if precision_line(d):
+        lines += [precision_line(d), ""]
     lines += _markdown_table(TABLE_HEADER, table_rows(d)) + ["", "## Per input camera (model)", ""]
     per_camera = [[_metric_label(name)[0]] + [_cell(p["model"]["per_camera"][c], _metric_label(name)[1])
                                               for c in d["cameras"]] for name, p in d["metrics"].items()]

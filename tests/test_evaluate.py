@@ -96,6 +96,12 @@ def test_metrics_validate_and_equal_an_independent_computation(run: Path, capsys
     assert document["depth_median_error_robot_mm"] == pytest.approx(
         np.mean(mine["depth_groundtruth_robot_median_mm"]), rel=1e-4)
     assert "| depth groundtruth robot median (mm) |" in (run / "metrics.md").read_text()
+    # the headlines' standard errors over the two samples, each sample's four images averaged first
+    for headline, name in (("depth_error_robot_mm", "depth_groundtruth_robot_mm"),
+                           ("flow_error_all_px", "flow_groundtruth_all_px")):
+        per_sample = np.asarray(mine[name]).reshape(2, 4).mean(axis=1)
+        assert document["standard_errors"][headline] == pytest.approx(np.std(per_sample, ddof=1) / np.sqrt(2), rel=1e-4)
+    assert "Standard error over the 2 samples" in (run / "metrics.md").read_text()
     assert document["flow_error_all_px"] == pytest.approx(np.mean(mine["flow_groundtruth_all_px"]), rel=1e-4)
     zero = document["metrics"]["flow_shard_robot_px"]["zero_motion"]["overall"]["mean"]
     assert zero == pytest.approx(np.mean(zero_motion_robot), rel=1e-4)
