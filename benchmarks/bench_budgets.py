@@ -70,6 +70,9 @@ def measure(dataset: str, run: Path, budgets_min: tuple[float, ...], overrides: 
                      "depth_error_all_mm": document["depth_error_all_mm"],
                      "flow_error_robot_px": document["flow_error_robot_px"],
                      "flow_error_all_px": document["flow_error_all_px"],
+                     # how far other held-out samples could move the two headlines (evaluate.standard_errors)
+                     "depth_error_robot_se_mm": document["standard_errors"]["depth_error_robot_mm"],
+                     "flow_error_robot_se_px": document["standard_errors"]["flow_error_robot_px"],
                      "jacobian_relative_error": (jacobian.get("relative_frobenius") or {}).get("mean"),
                      "eval_s": round(time.perf_counter() - started, 1)})
         if step >= config.steps:

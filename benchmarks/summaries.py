@@ -54,10 +54,16 @@ def train(r: dict) -> list[tuple[str, str]]:
              f"{r['seconds_per_step']:.3f} s/step, peak {r['peak_rss_mb']} MB")]
 
 
+def _error(x: dict, se: str) -> str:
+    """ ± the standard error over the held-out samples, where the row has one."""
+    return f" ± {_f(x[se], 3 if se.endswith('px') else 2)}" if x.get(se) is not None else ""
+
+
 def budgets(r: dict) -> list[tuple[str, str]]:
     return [(f"accuracy after {x['budget_min']:g} min of training (step {x['step']})",
-             f"depth robot {_f(x['depth_error_robot_mm'])} mm (target <= 5), all {_f(x['depth_error_all_mm'])} mm; "
-             f"flow robot {_f(x['flow_error_robot_px'], 3)} px (target <= 0.5), all {_f(x['flow_error_all_px'], 3)} px"
+             f"depth robot {_f(x['depth_error_robot_mm'])}{_error(x, 'depth_error_robot_se_mm')} mm (target <= 5), "
+             f"all {_f(x['depth_error_all_mm'])} mm; flow robot {_f(x['flow_error_robot_px'], 3)}"
+             f"{_error(x, 'flow_error_robot_se_px')} px (target <= 0.5), all {_f(x['flow_error_all_px'], 3)} px"
              + (f"; Jacobian rel. error {x['jacobian_relative_error']:.2f}" if x.get("jacobian_relative_error")
                 is not None else "")) for x in r["rows"]]
 
