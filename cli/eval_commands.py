@@ -71,8 +71,9 @@ def eval_depth_flow(app: AppContext, run: Path, dataset: Path | None, split: str
         table.add_row(*row)
     console = app.console
     console.print(table)
-    if precision_line(document):
-        console.print(precision_line(document))
+    precision = precision_line(document)
+    if precision:
+        console.print(precision)
     if document["jacobian"]:
         j = document["jacobian"]
         console.print(f"marker Jacobians ({j['markers']} markers): relative Frobenius error "

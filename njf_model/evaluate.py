@@ -368,8 +368,8 @@ def _standard_error_over_samples(records: list[dict], metric: str) -> float | No
     by_sample: dict = {}
     for r in records:
         by_sample.setdefault((r["episode"], r["step"]), []).append(r["values"]["model"][metric])
-    means = [np.nanmean(np.asarray(v, dtype=float)) for v in by_sample.values()
-             if np.isfinite(np.asarray(v, dtype=float)).any()]
+    samples = [np.asarray(v, dtype=float) for v in by_sample.values()]
+    means = [np.nanmean(v) for v in samples if np.isfinite(v).any()]
     if len(means) < 2:
         return None
     return float(np.std(means, ddof=1) / np.sqrt(len(means)))

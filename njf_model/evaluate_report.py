@@ -70,8 +70,9 @@ def markdown_report(document: dict) -> str:
              f"Headline (against {d['headline_reference']}): depth {_number(d['depth_error_all_mm'])} mm all / "
              f"{_number(d['depth_error_robot_mm'])} mm robot (median {_number(d.get('depth_median_error_robot_mm'))}); flow {_number(d['flow_error_all_px'])} px all / "
              f"{_number(d['flow_error_robot_px'])} px robot.", ""]
-    if precision_line(d):
-        lines += [precision_line(d), ""]
+    precision = precision_line(d)
+    if precision:
+        lines += [precision, ""]
     lines += _markdown_table(TABLE_HEADER, table_rows(d)) + ["", "## Per input camera (model)", ""]
     per_camera = [[_metric_label(name)[0]] + [_cell(p["model"]["per_camera"][c], _metric_label(name)[1])
                                               for c in d["cameras"]] for name, p in d["metrics"].items()]
