@@ -41,6 +41,13 @@ class TrainProgress:
                        f"depth {record['depth']:.4f}, flow {record['flow']:.3f}) {record['rays_per_s']:.0f} rays/s",
                        err=True)
 
+    def notice(self, text: str) -> None:
+        """One line about the run that the user can act on (printed even in the middle of the bar)."""
+        if self.rich:
+            self.bar.console.print(f"train: {text}", markup=False, highlight=False)
+        elif not self.quiet:
+            click.echo(f"train: {text}", err=True)
+
     def finish(self) -> None:
         if self.rich:
             self.bar.stop()

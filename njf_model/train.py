@@ -78,6 +78,7 @@ class SampleStream:
         self.dataset = ShardDataset(indexes, "train", shuffle_buffer=config.shuffle_buffer, seed=config.seed,
                                     cache_mb=config.loader_cache_mb)
         self.epoch, self.position = epoch, position
+        self.epochs_finished = 0  # by this stream (a resumed run's first epoch may have started before it)
         self._iterator = self._start()
 
     def _start(self):
@@ -95,8 +96,20 @@ class SampleStream:
                 self.position += 1
             except StopIteration:
                 self.epoch, self.position = self.epoch + 1, 0
+                self.epochs_finished += 1
                 self._iterator = self._start()
         return samples
+
+    def cache_notice(self) -> str | None:
+        """Once this stream has read an epoch, a line saying so if the loader's cache could not hold it:
+        the rest is decoded again every epoch, which can slow a CPU step by a third."""
+        shortfall = self.dataset.cache_shortfall() if self.epochs_finished else None
+        if shortfall is None:
+            return None
+        cached, shards, needed_mb = shortfall
+        return (f"the loader's cache (loader_cache_mb {self.dataset.cache_bytes / 2 ** 20:.0f}) holds {cached} of the "
+                f"{shards} training shards decoded; the rest are decoded again every epoch, which slows each step: "
+                f"--set loader_cache_mb={int(needed_mb * 1.05) + 1} keeps them all (memory allowing)")
 
 
 def scene_bounds(index: dict, config: TrainConfig) -> tuple[float, float, float, float]:
@@ -334,6 +347,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     seconds_before = _metrics_kept_to(run, start) if rank == 0 and checkpoint is not None else 0.0
     last_log, last_log_step, started = time.perf_counter(), start, time.perf_counter()
     losses = {}
+    cache_noticed = False
     if progress is not None:
         progress.start(start, end)
     for step in range(start, end):
@@ -347,6 +361,11 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                            recolour_probability=config.recolour_probability, generator=generator,
                            input_view_fraction=config.input_view_fraction, box=box_tensors,
                            large_inputs=config.model.input_crop, moving_fraction=config.moving_ray_fraction)
+        if not cache_noticed and stream.epochs_finished:
+            cache_noticed = True
+            notice = stream.cache_notice()
+            if notice is not None and rank == 0 and progress is not None:
+                progress.notice(notice)
         losses = model(batch)
         if not torch.isfinite(losses["total"]):
             last = latest_checkpoint(run)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ORACLE_SOURCES, njf, tiny_finger_shards
+from conftest import ORACLE_SOURCES, njf, njf_output, tiny_finger_shards
 from njf_data.dataset import Dataset
 from njf_data.errors import NjfError
 from njf_data.shards import ShardIndex
@@ -290,6 +290,27 @@ def test_a_run_stopped_after_its_checkpoint_resumes_with_one_metrics_row_per_ste
     assert after[:len(before)] == before
     seconds = [row["seconds"] for row in after]
     assert seconds == sorted(seconds) and seconds[len(before)] > before[-1]["seconds"]  # training time carries on
+
+
+def test_training_says_once_when_the_loader_cache_cannot_hold_the_training_split(shards: Path, tmp_path: Path,
+                                                                                capsys) -> None:
+    import re
+
+    from njf_data.shards import ShardDataset
+
+    decoded_mb = sum(value.nbytes for sample in ShardDataset(shards / "shards", "train", as_tensors=False)
+                     for value in vars(sample).values() if isinstance(value, np.ndarray)) / 2 ** 20
+    train_shards = len(ShardIndex.open(shards / "shards").shards("train"))
+    code, _, err = njf_output(capsys, "train", shards, "--out", tmp_path / "small-cache", "--steps", "12", *TINY,
+                              "--set", f"loader_cache_mb={decoded_mb / 100}")
+    assert code == 0
+    notices = [line for line in err.splitlines() if "loader_cache_mb" in line]
+    assert len(notices) == 1, err  # once, though every epoch reads the split again
+    assert f"holds 0 of the {train_shards} training shards" in notices[0]
+    suggested = int(re.search(r"--set loader_cache_mb=(\d+)", notices[0]).group(1))
+    assert decoded_mb <= suggested <= 1.1 * decoded_mb + 1
+    code, _, err = njf_output(capsys, "train", shards, "--out", tmp_path / "default-cache", "--steps", "12", *TINY)
+    assert code == 0 and "loader_cache_mb" not in err
 
 
 def test_a_new_run_refuses_an_existing_folder_and_resume_needs_one(shards: Path, trained: Path,

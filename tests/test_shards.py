@@ -216,6 +216,9 @@ def test_a_cache_smaller_than_the_split_keeps_whole_shards_and_reads_the_rest(fi
                            cache_mb=1.5 * per_shard * sample_mb)
     got = _epochs(partial, 2)
     assert len(partial._cache) == 1  # one shard fits, the next does not
+    cached, read, needed_mb = partial.cache_shortfall()
+    assert (cached, read) == (1, len(ShardIndex.open(folder).shards("train")))
+    assert needed_mb == pytest.approx(len(reference[0]) * sample_mb, rel=0.01)  # every sample is the same size here
     assert [[s.key for s in epoch] for epoch in got] == [[s.key for s in epoch] for epoch in reference]
 
 

@@ -113,6 +113,7 @@ class ShardDataset(IterableDataset):
         self.cache_bytes = int(cache_mb * 2 ** 20)
         self._cache: dict[int, list[TrainingTuple]] = {}  # shard number -> this reader's samples of it
         self._cached_bytes = 0
+        self._uncached: dict[int, int] = {}  # shard number -> decoded bytes of its samples that did not fit
         self.split, self.shuffle_buffer, self.seed, self.verify = split, shuffle_buffer, seed, verify
         self.rank, self.world_size, self.as_tensors = rank, world_size, as_tensors
         self.epoch = 0
@@ -148,9 +149,9 @@ class ShardDataset(IterableDataset):
             kept, kept_bytes = [], 0
             for sample in read_shard(path, shard["samples"]):
                 if whole_shards or position % readers == slot:
+                    kept_bytes += _nbytes(sample)
                     if kept is not None:
                         kept.append(sample)
-                        kept_bytes += _nbytes(sample)
                         if self._cached_bytes + kept_bytes > self.cache_bytes:
                             kept = None  # this shard does not fit: read it from disk every epoch
                     yield sample
@@ -158,6 +159,16 @@ class ShardDataset(IterableDataset):
             if kept is not None:
                 self._cache[shard_number] = kept
                 self._cached_bytes += kept_bytes
+            elif self.cache_bytes:
+                self._uncached[shard_number] = kept_bytes
+
+    def cache_shortfall(self) -> tuple[int, int, float] | None:
+        """After an epoch with a cache too small for this reader's samples: (shards cached, shards read,
+        MB the cache would need to hold them all); None when everything read so far fits (or no cache)."""
+        if not self._uncached:
+            return None
+        needed = (self._cached_bytes + sum(self._uncached.values())) / 2 ** 20
+        return len(self._cache), len(self._cache) + len(self._uncached), needed
 
     def __iter__(self) -> Iterator:
         slot, _ = _reader_slot(self.rank, self.world_size)
