@@ -77,15 +77,16 @@ def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, point
     return low.tolist(), high.tolist()
 
 
-def robot_box_from_shards(indexes: ShardIndex | Sequence[ShardIndex], *, count: int = 48, margin_m: float = 0.03
-                          ) -> tuple[list[float], list[float]]:
+def robot_box_from_shards(indexes: ShardIndex | Sequence[ShardIndex], *, count: int = 48, margin_m: float = 0.03,
+                          quantile: float = 0.005) -> tuple[list[float], list[float]]:
     """The box from ``count`` training samples spread evenly over one or several shard sets (the same
     on every rank)."""
     indexes = [indexes] if isinstance(indexes, ShardIndex) else list(indexes)
     train = [(index, e) for index in indexes for e in index.index["samples"]
              if index.index["shards"][e["shard"]]["split"] == "train"]
     chosen = train[::max(1, len(train) // count)][:count]
-    return robot_box([to_tensors(index.read(e["episode"], e["step"])) for index, e in chosen], margin_m=margin_m)
+    return robot_box([to_tensors(index.read(e["episode"], e["step"])) for index, e in chosen], margin_m=margin_m,
+                     quantile=quantile)
 
 
 @shaped

@@ -53,6 +53,7 @@ class TrainConfig:
     far_m: float | None = None
     robot_box: bool = True  # sample rays only inside the box the training robot masks span (njf_model/bounds.py)
     robot_box_margin_m: float = 0.03
+    robot_box_quantile: float = 0.005  # share of lifted robot points each face of the box may leave outside
     robot_ray_fraction: float = 0.5  # share of rays drawn from robot pixels of the target view
     moving_ray_fraction: float = 0.0  # share of those robot rays drawn in proportion to the pixel's flow length
     input_view_fraction: float = 0.5  # share of samples whose target view is the input view itself
@@ -78,7 +79,7 @@ class TrainConfig:
 
 
 # What a run saved before a training setting existed was trained with: its config lacks these keys.
-TRAINING_BEFORE_SETTINGS_EXISTED = {"depth_loss": "squared"}
+TRAINING_BEFORE_SETTINGS_EXISTED = {"depth_loss": "squared", "robot_box_quantile": 0.005}
 
 
 def convert_setting(raw: Any, type_name: str, dotted: str) -> Any:

@@ -284,8 +284,12 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     if config.threads:
         torch.set_num_threads(config.threads)
 
+    if not 0.0 <= config.robot_box_quantile < 0.5:
+        raise NjfError(f"robot_box_quantile={config.robot_box_quantile}: give a share of the robot's points in "
+                       "[0, 0.5), e.g. 0.001")
     near, far, typical_depth, scale = scene_bounds(index, config)
-    box = robot_box_from_shards(indexes, margin_m=config.robot_box_margin_m) if config.robot_box else None
+    box = (robot_box_from_shards(indexes, margin_m=config.robot_box_margin_m, quantile=config.robot_box_quantile)
+           if config.robot_box else None)
     box_tensors = None if box is None else (torch.tensor(box[0]), torch.tensor(box[1]))
     world_coordinates = {} if box is None else {"world_centre_m": tuple((np.add(box[0], box[1]) / 2).tolist()),
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}

@@ -636,6 +636,23 @@ def test_a_run_with_a_larger_input_crop_encodes_at_that_size(shards: Path, tmp_p
     assert "with model.input_crop=true" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
+def test_the_robot_box_quantile_sets_how_much_of_the_robot_the_box_may_leave_out(shards: Path, tmp_path: Path,
+                                                                                capsys) -> None:
+    boxes = {}
+    for quantile in ("0", "0.2"):
+        run = tmp_path / f"q{quantile}"
+        assert njf("train", shards, "--out", run, "--steps", "1", *TINY, "--set", f"robot_box_quantile={quantile}",
+                   "--quiet") == 0
+        boxes[quantile] = json.loads((run / "model.json").read_text())["robot_box"]
+    # Every face of the box holding all the lifted points lies beyond the one that leaves a fifth out.
+    assert all(a < b for a, b in zip(boxes["0"]["low"], boxes["0.2"]["low"]))
+    assert all(a > b for a, b in zip(boxes["0"]["high"], boxes["0.2"]["high"]))
+    capsys.readouterr()
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "1", *TINY, "--set", "robot_box_quantile=0.5",
+               "--quiet") == 1
+    assert "robot_box_quantile=0.5" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
 def test_a_run_whose_jacobian_sees_the_command_needs_it_and_answers_to_it(shards: Path, tmp_path: Path,
                                                                           capsys) -> None:
     run = tmp_path / "command"
