@@ -10,7 +10,9 @@ lies over 2 cm away in depth: one link in front of another) or `interior`. Per r
 the pixels and of the summed error, mean and median |error| in mm, the share over 20 mm, and of
 those how many the model put behind the truth (the rest are in front of it). The same robot pixels
 are also split by the robot body the sim drew there (`links`: share of pixels and of the error, mean
-and median mm), since a link's depth depends on the pose of every link before it. Pixels are pooled over
+and median mm), since a link's depth depends on the pose of every link before it, and by whether the
+sim's surface point there lies outside the run's robot box (`outside_box`, overall and per link):
+rays are sampled only inside the box, so such a pixel cannot be rendered at its depth. Pixels are pooled over
 all images, so the overall mean differs a little from eval-depth-flow's mean of per-image means.
 Prints JSON naming the machine. Evaluation only: sim ground truth.
 """
@@ -29,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
 from njf_data.errors import NjfError  # noqa: E402
+from njf_model.cameras import pixel_rays  # noqa: E402
 from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, valid_depth  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 from njf_model.train import checkpoint_at  # noqa: E402
@@ -53,6 +56,29 @@ def regions(robot: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
             "interior": robot & ~silhouette & ~edge}
 
 
+def outside_box(model: TrainedModel, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixel's surface point at ``depth`` (z-depth, m) lies outside the run's robot
+    box (all False for a run without one)."""
+    if model.box is None:
+        return np.zeros(depth.shape, bool)
+    height, width = depth.shape
+    ys, xs = np.mgrid[0:height, 0:width]
+    pixels = torch.tensor(np.stack([xs, ys], -1).reshape(-1, 2), dtype=torch.float64)
+    origins, directions = pixel_rays(torch.tensor(K, dtype=torch.float64), torch.tensor(world_from_camera,
+                                                                                       dtype=torch.float64), pixels)
+    points = (origins + torch.tensor(depth, dtype=torch.float64).reshape(-1, 1) * directions).numpy()
+    low, high = (corner.numpy() for corner in model.box)
+    return np.any((points < low) | (points > high), axis=1).reshape(height, width)
+
+
+def outside_summary(error: np.ndarray, outside: np.ndarray, pooled: np.ndarray) -> dict:
+    """Of these pixels' |errors| (mm), those whose surface lies outside the box: their share of the
+    pixels, their mean error, and their share of the error summed over ``pooled``."""
+    return {"pixel_share": float(outside.mean()) if outside.size else 0.0,
+            "mean_mm": float(error[outside].mean()) if outside.any() else None,
+            "error_share_of_all": float(error[outside].sum() / pooled.sum())}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -74,6 +100,7 @@ def main() -> None:
         sys.exit(f"error: {args.dataset} has no sim ground truth (groundtruth/); use a capture from `njf capture sim`")
     signed: dict[str, list[np.ndarray]] = {name: [] for name in REGIONS}
     by_link: dict[str, list[np.ndarray]] = {}
+    outside_by_link: dict[str, list[np.ndarray]] = {}
     for sample in evaluation_samples(evaluator.folder, args.split, args.samples):
         episode_truth = evaluator.truth(sample.episode)
         truth = episode_truth.observation(sample.step)
@@ -87,8 +114,10 @@ def main() -> None:
             for name, where in regions(robot, reference).items():
                 signed[name].append(signed_error_mm[where & valid])
             body = truth["body"][i]
+            outside = outside_box(model, reference, sample.K[i], sample.world_from_camera[i])
             for index, link in enumerate(episode_truth.body_names):
                 by_link.setdefault(link, []).append(np.abs(signed_error_mm[valid & (body == index)]))
+                outside_by_link.setdefault(link, []).append(outside[valid & (body == index)])
     signed_mm = {name: np.concatenate(values) for name, values in signed.items()}
     pooled = np.abs(np.concatenate(list(signed_mm.values())))
     result = {}
@@ -102,17 +131,21 @@ def main() -> None:
                         "behind_truth_share_of_over_20mm": float((sign[large] > 0).mean()) if large.any() else None}
     links = {}
     for link, values in by_link.items():
-        error = np.concatenate(values)
+        error, out = np.concatenate(values), np.concatenate(outside_by_link[link])
         if error.size:
             links[link] = {"pixel_share": float(error.size / pooled.size), "error_share": float(error.sum() / pooled.sum()),
-                           "mean_mm": float(error.mean()), "median_mm": float(np.median(error))}
+                           "mean_mm": float(error.mean()), "median_mm": float(np.median(error)),
+                           "outside_box": outside_summary(error, out, pooled)}
+    all_errors = np.concatenate([np.concatenate(v) for v in by_link.values()])
+    all_outside = np.concatenate([np.concatenate(v) for v in outside_by_link.values()])
     worst = np.sort(pooled)[int(0.95 * pooled.size):]
     print(json.dumps({"benchmark": "depth_regions", "machine": machine(),
                       "command": "python benchmarks/bench_depth_regions.py " + " ".join(sys.argv[1:]),
                       "run": str(args.run), "checkpoint_step": model.step, "dataset": str(args.dataset),
                       "split": args.split, "samples": args.samples, "robot_pixels": int(pooled.size), "mean_mm": float(pooled.mean()),
                       "median_mm": float(np.median(pooled)), "worst_5pct_error_share": float(worst.sum() / pooled.sum()),
-                      "regions": result, "links": links}, indent=1))
+                      "regions": result, "outside_box": outside_summary(all_errors, all_outside, all_errors),
+                      "links": links}, indent=1))
 
 
 if __name__ == "__main__":
