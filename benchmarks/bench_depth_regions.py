@@ -31,7 +31,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
 from njf_data.errors import NjfError  # noqa: E402
-from njf_model.cameras import pixel_rays  # noqa: E402
 from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, valid_depth  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 from njf_model.train import checkpoint_at  # noqa: E402
@@ -54,21 +53,6 @@ def regions(robot: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
         edge |= neighbour_robot & (np.abs(neighbour_depth - depth) > DEPTH_EDGE_M)
     return {"silhouette": robot & silhouette, "depth_edge": robot & ~silhouette & edge,
             "interior": robot & ~silhouette & ~edge}
-
-
-def outside_box(model: TrainedModel, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the pixel's surface point at ``depth`` (z-depth, m) lies outside the run's robot
-    box (all False for a run without one)."""
-    if model.box is None:
-        return np.zeros(depth.shape, bool)
-    height, width = depth.shape
-    ys, xs = np.mgrid[0:height, 0:width]
-    pixels = torch.tensor(np.stack([xs, ys], -1).reshape(-1, 2), dtype=torch.float64)
-    origins, directions = pixel_rays(torch.tensor(K, dtype=torch.float64), torch.tensor(world_from_camera,
-                                                                                       dtype=torch.float64), pixels)
-    points = (origins + torch.tensor(depth, dtype=torch.float64).reshape(-1, 1) * directions).numpy()
-    low, high = (corner.numpy() for corner in model.box)
-    return np.any((points < low) | (points > high), axis=1).reshape(height, width)
 
 
 def outside_summary(error: np.ndarray, outside: np.ndarray, pooled: np.ndarray) -> dict:
@@ -114,7 +98,7 @@ def main() -> None:
             for name, where in regions(robot, reference).items():
                 signed[name].append(signed_error_mm[where & valid])
             body = truth["body"][i]
-            outside = outside_box(model, reference, sample.K[i], sample.world_from_camera[i])
+            outside = model.outside_box(reference, sample.K[i], sample.world_from_camera[i])
             for index, link in enumerate(episode_truth.body_names):
                 by_link.setdefault(link, []).append(np.abs(signed_error_mm[valid & (body == index)]))
                 outside_by_link.setdefault(link, []).append(outside[valid & (body == index)])

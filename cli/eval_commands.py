@@ -48,7 +48,7 @@ def eval_depth_flow(app: AppContext, run: Path, dataset: Path | None, split: str
                     checkpoint_step: int | None, occlusion_sweep: bool, ratios, seed: int, out: Path | None, quiet: bool, as_json: bool) -> None:
     """Depth, flow and Jacobian errors of RUN on held-out data (Extended Data Table 2)."""
     from njf_model.evaluate import SWEEP_RATIOS, EvalOptions, evaluate
-    from njf_model.evaluate_report import TABLE_HEADER, precision_line, table_rows, write_report
+    from njf_model.evaluate_report import TABLE_HEADER, outside_box_line, precision_line, table_rows, write_report
 
     if ratios is not None and not occlusion_sweep:
         raise click.UsageError("--ratios needs --occlusion-sweep")
@@ -71,9 +71,9 @@ def eval_depth_flow(app: AppContext, run: Path, dataset: Path | None, split: str
         table.add_row(*row)
     console = app.console
     console.print(table)
-    precision = precision_line(document)
-    if precision:
-        console.print(precision)
+    for line in (precision_line(document), outside_box_line(document)):
+        if line:
+            console.print(line)
     if document["jacobian"]:
         j = document["jacobian"]
         console.print(f"marker Jacobians ({j['markers']} markers): relative Frobenius error "

@@ -281,6 +281,15 @@ class Evaluator:
             for j in self.targets(i):
                 depth, flow = self.render(encoding, sample.K[j], sample.world_from_camera[j], sample.delta)
                 everywhere = np.ones(robot[j].shape, bool)
+                # Robot pixels whose surface (by each reference depth) lies outside the robot box: the
+                # run samples no ray there, so their depth is out of its reach whatever it learnt.
+                outside_boxes = {name: self.model.outside_box(reference, sample.K[j], sample.world_from_camera[j])
+                                 for name, reference in (("captured", sample.depth[j]),
+                                                         ("groundtruth", None if gt is None else gt["depth"][j]))
+                                 if reference is not None}
+                best = outside_boxes["groundtruth" if gt is not None else "captured"]
+                best_depth = gt["depth"][j] if gt is not None else sample.depth[j]
+                robot_valid = valid_depth(best_depth, robot[j], far)
                 predictors = {"model": (depth, flow), "zero_motion": (None, np.zeros_like(flow)),
                               "train_mean": (means[1][j], means[0][j])}
                 values = {}
@@ -290,7 +299,9 @@ class Evaluator:
                     if gt is not None:
                         references.append(("groundtruth", gt["depth"][j], "groundtruth", gt["flow"][j]))
                     for depth_ref, depth_image, flow_ref, flow_image in references:
-                        for pixels, where in (("all", everywhere), ("robot", robot[j])):
+                        outside = robot[j] & outside_boxes[depth_ref]
+                        for pixels, where in (("all", everywhere), ("robot", robot[j]),
+                                              ("robot_outside_box", outside)):
                             if d is not None:
                                 v[f"depth_{depth_ref}_{pixels}_mm"] = depth_error_mm(d, depth_image, where, far)
                                 v[f"depth_{depth_ref}_{pixels}_median_mm"] = depth_error_mm(d, depth_image, where,
@@ -300,7 +311,9 @@ class Evaluator:
                             v[f"flow_{flow_ref}_{pixels}_capture_px"] = error / s
                     values[name] = v
                 records.append({"episode": sample.episode, "step": int(sample.step), "input_camera": input_camera,
-                                "target_camera": sample.camera_ids[j], "values": values})
+                                "target_camera": sample.camera_ids[j], "values": values,
+                                "robot_pixels": int(robot_valid.sum()),
+                                "robot_pixels_outside_box": int((robot_valid & best).sum())})
         return records, jacobians
 
     def jacobian_record(self, sample: TrainingTuple, i: int, encoding) -> dict | None:
@@ -361,6 +374,13 @@ def _aggregate(records: list[dict], camera_ids: list[str]) -> dict:
     return table
 
 
+def _outside_share(records: list[dict]) -> float | None:
+    """The share of all evaluated robot pixels (with a valid reference depth) whose surface lies
+    outside the run's robot box."""
+    robot = sum(r["robot_pixels"] for r in records)
+    return sum(r["robot_pixels_outside_box"] for r in records) / robot if robot else None
+
+
 def _standard_error_over_samples(records: list[dict], metric: str) -> float | None:
     """The standard error of the model's mean ``metric`` over the evaluated samples: each sample's
     images averaged first, since the images of one sample share its pose and move together (the
@@ -419,6 +439,7 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
 
     headlines = {"depth_error_robot_mm": ("depth", "robot"), "depth_error_all_mm": ("depth", "all"),
                  "depth_median_error_robot_mm": ("depth", "robot", "median_"),
+                 "depth_error_robot_outside_box_mm": ("depth", "robot_outside_box"),
                  "flow_error_robot_px": ("flow", "robot"), "flow_error_all_px": ("flow", "all")}
 
     timing = evaluator.timing
@@ -430,6 +451,7 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
         "capture_scale": evaluator.scale, "far_m": model.far, "ground_truth": evaluator.has_truth,
         "sources": evaluator.index["sources"], "headline_reference": reference or "captured depth, shard flow",
         **{name: headline(*key) for name, key in headlines.items()},
+        "robot_outside_box_share": _outside_share(records),
         "standard_errors": {name: _standard_error_over_samples(records, metric(*key)) for name, key in headlines.items()},
         "metrics": table, "jacobian": _jacobian_summary(jacobians, model.command_names),
         "occlusion_sweep": evaluator.sweep(samples, options.occlusion_ratios) if options.occlusion_ratios else None,

@@ -5,6 +5,7 @@ The table's rows are shared by the Markdown file and the table the command print
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from njf_model.evaluate import METRICS_SCHEMA
@@ -20,12 +21,26 @@ def _cell(entry: dict | None, digits: int = 3) -> str:
     return f"{entry['mean']:.{digits}f} ± {entry['std']:.{digits}f}"
 
 
+_METRIC_NAME = re.compile(r"(depth|flow)_([a-z]+)_(all|robot_outside_box|robot)_(median_)?(mm|px|capture_px)")
+_PIXEL_LABELS = {"all": "all", "robot": "robot", "robot_outside_box": "robot outside box"}
+
+
 def _metric_label(name: str) -> tuple[str, int]:
     """("depth groundtruth robot (mm)", decimals) of a metric name."""
-    quantity, reference, pixels, *unit = name.split("_")
-    statistic = " median" if unit[0] == "median" else ""
-    unit = "px at capture" if unit == ["capture", "px"] else unit[-1]
-    return f"{quantity} {reference} {pixels}{statistic} ({unit})", 1 if unit == "mm" else 3
+    quantity, reference, pixels, median, unit = _METRIC_NAME.fullmatch(name).groups()
+    statistic = " median" if median else ""
+    unit = "px at capture" if unit == "capture_px" else unit
+    return f"{quantity} {reference} {_PIXEL_LABELS[pixels]}{statistic} ({unit})", 1 if unit == "mm" else 3
+
+
+def outside_box_line(document: dict) -> str | None:
+    """What share of the robot pixels the run's robot box leaves out, and their depth error (None
+    where the metrics file predates the figure or no pixel lies outside)."""
+    share = document.get("robot_outside_box_share")
+    if not share:
+        return None
+    return (f"{100 * share:.1f} % of the robot pixels lie outside the run's robot box, where no ray is sampled: "
+            f"their depth error is {_number(document.get('depth_error_robot_outside_box_mm'))} mm.")
 
 
 def precision_line(document: dict) -> str | None:
@@ -70,9 +85,9 @@ def markdown_report(document: dict) -> str:
              f"Headline (against {d['headline_reference']}): depth {_number(d['depth_error_all_mm'])} mm all / "
              f"{_number(d['depth_error_robot_mm'])} mm robot (median {_number(d.get('depth_median_error_robot_mm'))}); flow {_number(d['flow_error_all_px'])} px all / "
              f"{_number(d['flow_error_robot_px'])} px robot.", ""]
-    precision = precision_line(d)
-    if precision:
-        lines += [precision, ""]
+    for line in (precision_line(d), outside_box_line(d)):
+        if line:
+            lines += [line, ""]
     lines += _markdown_table(TABLE_HEADER, table_rows(d)) + ["", "## Per input camera (model)", ""]
     per_camera = [[_metric_label(name)[0]] + [_cell(p["model"]["per_camera"][c], _metric_label(name)[1])
                                               for c in d["cameras"]] for name, p in d["metrics"].items()]

@@ -122,6 +122,20 @@ class TrainedModel:
             return sample.input_rgb[i]
         return sample.rgb[i]
 
+    def outside_box(self, depth: np.ndarray, K, world_from_camera) -> np.ndarray:
+        """(H, W) bool: the pixels whose surface point at ``depth`` (z-depth, m; 0 where unknown)
+        lies outside the run's robot box. Rays are sampled only inside the box, so the run cannot
+        render these pixels at their depth (all False for a run without a box)."""
+        if self.box is None:
+            return np.zeros(depth.shape, bool)
+        height, width = depth.shape
+        origins, directions = pixel_rays(_tensor(K, torch.float64), _tensor(world_from_camera, torch.float64),
+                                         image_pixels(width, height).to(torch.float64))
+        points = origins + torch.as_tensor(depth, dtype=torch.float64).reshape(-1, 1) * directions
+        low, high = (corner.to(torch.float64) for corner in self.box)
+        outside = ((points < low) | (points > high)).any(-1).reshape(height, width).numpy()
+        return outside & (depth > 0)
+
     @torch.no_grad()
     def query(self, encoding: Encoding, points) -> FieldOutputs:
         """σ, c, J at world points (N, 3) (batch of one)."""

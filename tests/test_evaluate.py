@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -162,6 +163,47 @@ def test_ground_truth_names_the_robot_body_at_each_robot_pixel(run: Path) -> Non
     assert np.array_equal(observed["body"] >= 0, np.stack(mine["robot"]))
     assert observed["body"].max() < len(names)
     assert len(np.unique(observed["body"][observed["body"] >= 0])) >= 2
+
+
+def test_the_robot_pixels_outside_the_robot_box_are_counted_and_scored(run: Path, tmp_path: Path) -> None:
+    # The same run with its robot box (where rays are sampled) shrunk to the middle of each axis, so
+    # that part of the robot lies outside it.
+    narrowed = tmp_path / "narrowed"
+    shutil.copytree(run, narrowed)
+    meta = json.loads((narrowed / "model.json").read_text())
+    low, high = np.asarray(meta["robot_box"]["low"]), np.asarray(meta["robot_box"]["high"])
+    low, high = low + 0.3 * (high - low), high - 0.3 * (high - low)
+    meta["robot_box"] = {"low": low.tolist(), "high": high.tolist()}
+    (narrowed / "model.json").write_text(json.dumps(meta))
+    document = evaluate(narrowed, options=EvalOptions(views="input", max_samples=2))
+    validate(document, "metrics.schema.json", "narrowed")
+    index = ShardIndex.open(Path(document["dataset"]) / "shards")
+    robot_pixels = outside_pixels = 0
+    outside_errors = []
+    model = TrainedModel.load(narrowed)
+    for record in document["records"]:
+        sample = index.read(record["episode"], record["step"])
+        truth = _truth(Path(document["dataset"]), record["episode"], record["step"])
+        j = sample.camera_ids.index(record["target_camera"])
+        depth, robot = truth["depth"][j], truth["robot"][j]
+        valid = robot & (depth > 0) & (depth <= model.far)
+        # lift each pixel (x, y) at its true z-depth into the world, by hand
+        K, pose = sample.K[j].astype(float), sample.world_from_camera[j].astype(float)
+        ys, xs = np.mgrid[0:SIZE[1], 0:SIZE[0]]
+        camera = np.stack([(xs - K[0, 2]) / K[0, 0] * depth, (ys - K[1, 2]) / K[1, 1] * depth, depth], -1)
+        world = camera @ pose[:3, :3].T + pose[:3, 3]
+        outside = valid & ((world < low) | (world > high)).any(-1)
+        assert record["robot_pixels"] == valid.sum() and record["robot_pixels_outside_box"] == outside.sum()
+        robot_pixels, outside_pixels = robot_pixels + valid.sum(), outside_pixels + outside.sum()
+        if outside.any():
+            encoding = model.encode(model.input_image(sample, j), sample.K[j], sample.world_from_camera[j])
+            rendered = model.render(encoding, sample.K[j], sample.world_from_camera[j], image_pixels(*SIZE))
+            outside_errors.append(1000 * np.abs(rendered.depth.numpy().reshape(depth.shape) - depth)[outside].mean())
+    assert 0 < outside_pixels < robot_pixels
+    assert document["robot_outside_box_share"] == pytest.approx(outside_pixels / robot_pixels)
+    assert document["depth_error_robot_outside_box_mm"] == pytest.approx(np.mean(outside_errors), rel=1e-4)
+    paths = write_report(document, tmp_path / "report")
+    assert "of the robot pixels lie outside the run's robot box" in paths["markdown"].read_text()
 
 
 def test_occlusion_sweep_at_ratio_zero_equals_the_plain_evaluation(run: Path, tmp_path: Path) -> None:
