@@ -54,6 +54,9 @@ class TrainConfig:
     robot_box: bool = True  # sample rays only inside the box the training robot masks span (njf_model/bounds.py)
     robot_box_margin_m: float = 0.03
     robot_box_quantile: float = 0.005  # share of lifted robot points each face of the box may leave outside
+    # Rays sampled in a box at this quantile instead, while the input crop and the encoded coordinates keep
+    # robot_box_quantile's: a wider box for the rays alone (smaller values widen it). None: one box for both.
+    sample_box_quantile: float | None = None
     robot_ray_fraction: float = 0.5  # share of rays drawn from robot pixels of the target view
     moving_ray_fraction: float = 0.0  # share of those robot rays drawn in proportion to the pixel's flow length
     input_view_fraction: float = 0.5  # share of samples whose target view is the input view itself
@@ -79,7 +82,7 @@ class TrainConfig:
 
 
 # What a run saved before a training setting existed was trained with: its config lacks these keys.
-TRAINING_BEFORE_SETTINGS_EXISTED = {"depth_loss": "squared", "robot_box_quantile": 0.005}
+TRAINING_BEFORE_SETTINGS_EXISTED = {"depth_loss": "squared", "robot_box_quantile": 0.005, "sample_box_quantile": None}
 
 
 def convert_setting(raw: Any, type_name: str, dotted: str) -> Any:

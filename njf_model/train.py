@@ -284,13 +284,23 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     if config.threads:
         torch.set_num_threads(config.threads)
 
-    if not 0.0 <= config.robot_box_quantile < 0.5:
-        raise NjfError(f"robot_box_quantile={config.robot_box_quantile}: give a share of the robot's points in "
-                       "[0, 0.5), e.g. 0.001")
+    for name in ("robot_box_quantile", "sample_box_quantile"):
+        quantile = getattr(config, name)
+        if quantile is not None and not 0.0 <= quantile < 0.5:
+            raise NjfError(f"{name}={quantile}: give a share of the robot's points in [0, 0.5), e.g. 0.001")
+    if config.sample_box_quantile is not None and not config.robot_box:
+        raise NjfError("sample_box_quantile sets the robot box the rays are sampled in: keep robot_box=true, "
+                       "or leave sample_box_quantile unset")
     near, far, typical_depth, scale = scene_bounds(index, config)
+    # `box` frames the input crop and the encoded coordinates; `sample_box` bounds the rays' samples
+    # (and is the run's robot_box in model.json, which inference and control sample in). They are one box
+    # unless sample_box_quantile asks for a wider one, so the hand's reach is sampled without
+    # coarsening the crop.
     box = (robot_box_from_shards(indexes, margin_m=config.robot_box_margin_m, quantile=config.robot_box_quantile)
            if config.robot_box else None)
-    box_tensors = None if box is None else (torch.tensor(box[0]), torch.tensor(box[1]))
+    sample_box = box if config.sample_box_quantile is None else robot_box_from_shards(
+        indexes, margin_m=config.robot_box_margin_m, quantile=config.sample_box_quantile)
+    box_tensors = None if sample_box is None else (torch.tensor(sample_box[0]), torch.tensor(sample_box[1]))
     world_coordinates = {} if box is None else {"world_centre_m": tuple((np.add(box[0], box[1]) / 2).tolist()),
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
     if config.model.coordinates not in ("camera", "world") or (config.model.coordinates == "world" and box is None):
@@ -339,7 +349,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
         write_json_atomic(run / "model.json", {
             "field": asdict(field_config), "command_names": index["command_names"],
             "command_normalisation": index["command_normalisation"], "resolution": index["resolution"],
-            "near_m": near, "far_m": far, "robot_box": None if box is None else {"low": box[0], "high": box[1]},
+            "near_m": near, "far_m": far, "robot_box": None if sample_box is None else {"low": sample_box[0], "high": sample_box[1]},
             "inference_coarse_samples": config.inference_coarse_samples,
             "inference_fine_samples": config.inference_fine_samples, "dataset": str(dataset.root.resolve()),
             "also_datasets": also_roots,

@@ -653,6 +653,30 @@ def test_the_robot_box_quantile_sets_how_much_of_the_robot_the_box_may_leave_out
     assert "robot_box_quantile=0.5" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
+def test_a_sample_box_quantile_widens_the_rays_box_and_leaves_the_crop_box(shards: Path, tmp_path: Path,
+                                                                           capsys) -> None:
+    def boxes(run: Path, *settings: str) -> tuple[dict, dict]:
+        assert njf("train", shards, "--out", run, "--steps", "1", *TINY, "--set", "robot_box_quantile=0.2",
+                   *settings, "--quiet") == 0
+        meta = json.loads((run / "model.json").read_text())
+        return meta["robot_box"], {"low": meta["field"]["box_low_m"], "high": meta["field"]["box_high_m"]}
+
+    one_rays, one_crop = boxes(tmp_path / "one")
+    assert one_rays == one_crop  # by default the rays and the crop share the box
+    rays, crop = boxes(tmp_path / "two", "--set", "sample_box_quantile=0")
+    assert crop == one_crop  # the crop and the coordinates keep robot_box_quantile's box
+    assert all(a < b for a, b in zip(rays["low"], crop["low"]))
+    assert all(a > b for a, b in zip(rays["high"], crop["high"]))
+    capsys.readouterr()
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "1", *TINY, "--set", "sample_box_quantile=-1",
+               "--quiet") == 1
+    assert "sample_box_quantile=-1" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert njf("train", shards, "--out", tmp_path / "bad", "--steps", "1", *TINY, "--set", "sample_box_quantile=0",
+               "--set", "robot_box=false", "--set", "model.input_crop=false", "--set", "model.coordinates=camera",
+               "--quiet") == 1
+    assert "keep robot_box=true" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
 def test_a_run_whose_jacobian_sees_the_command_needs_it_and_answers_to_it(shards: Path, tmp_path: Path,
                                                                           capsys) -> None:
     run = tmp_path / "command"
