@@ -52,6 +52,13 @@ def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, point
     there (the visual hull; with one camera every point counts), and the ``quantile`` of the kept
     points on either side of each axis ignores the few wrong ones left.
     """
+    points = _lifted_robot_points(samples, points_per_image=points_per_image, agreement=agreement, seed=seed)
+    return _box_of(points, quantile, margin_m)
+
+
+def _lifted_robot_points(samples, *, points_per_image: int = 2000, agreement: float = 0.8, seed: int = 0
+                         ) -> np.ndarray:
+    """(N, 3) world points of the samples' robot pixels that the visual hull keeps (see robot_box)."""
     rng = np.random.default_rng(seed)
     lifted = []
     for sample in samples:
@@ -72,21 +79,25 @@ def robot_box(samples, *, quantile: float = 0.005, margin_m: float = 0.03, point
     if len(points) < 10:
         raise NjfError("the shards' robot masks hold too few pixels with valid depth to bound the robot; "
                        "check the segment stage (`njf eval-motion`) or give --set robot_box=false")
+    return points
+
+
+def _box_of(points: np.ndarray, quantile: float, margin_m: float) -> tuple[list[float], list[float]]:
     low = np.quantile(points, quantile, axis=0) - margin_m
     high = np.quantile(points, 1 - quantile, axis=0) + margin_m
     return low.tolist(), high.tolist()
 
 
-def robot_box_from_shards(indexes: ShardIndex | Sequence[ShardIndex], *, count: int = 48, margin_m: float = 0.03,
-                          quantile: float = 0.005) -> tuple[list[float], list[float]]:
-    """The box from ``count`` training samples spread evenly over one or several shard sets (the same
-    on every rank)."""
+def robot_boxes_from_shards(indexes: ShardIndex | Sequence[ShardIndex], quantiles: Sequence[float], *,
+                            count: int = 48, margin_m: float = 0.03) -> list[tuple[list[float], list[float]]]:
+    """One robot box per quantile, from ``count`` training samples spread evenly over one or several
+    shard sets (the same on every rank); the samples are read and lifted once for all of them."""
     indexes = [indexes] if isinstance(indexes, ShardIndex) else list(indexes)
     train = [(index, e) for index in indexes for e in index.index["samples"]
              if index.index["shards"][e["shard"]]["split"] == "train"]
     chosen = train[::max(1, len(train) // count)][:count]
-    return robot_box([to_tensors(index.read(e["episode"], e["step"])) for index, e in chosen], margin_m=margin_m,
-                     quantile=quantile)
+    points = _lifted_robot_points([to_tensors(index.read(e["episode"], e["step"])) for index, e in chosen])
+    return [_box_of(points, quantile, margin_m) for quantile in quantiles]
 
 
 @shaped

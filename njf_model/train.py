@@ -40,7 +40,7 @@ from njf_data.shards import ShardDataset, ShardIndex
 from njf_data.shards.stats import pool as pool_stats
 from njf_data.stages import dataset_status
 from njf_model.batch import StepBatch, collate, make_batch
-from njf_model.bounds import robot_box_from_shards
+from njf_model.bounds import robot_boxes_from_shards
 from njf_model.config import TRAINING_BEFORE_SETTINGS_EXISTED, TrainConfig, from_json, to_json
 from njf_model.encoder import checked_refine_blocks, checked_stage_blocks, checked_widths
 from njf_model.field import BEFORE_SETTINGS_EXISTED, JACOBIAN_FORMS, FieldConfig, NeuralJacobianField
@@ -296,10 +296,11 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     # (and is the run's robot_box in model.json, which inference and control sample in). They are one box
     # unless sample_box_quantile asks for a wider one, so the hand's reach is sampled without
     # coarsening the crop.
-    box = (robot_box_from_shards(indexes, margin_m=config.robot_box_margin_m, quantile=config.robot_box_quantile)
-           if config.robot_box else None)
-    sample_box = box if config.sample_box_quantile is None else robot_box_from_shards(
-        indexes, margin_m=config.robot_box_margin_m, quantile=config.sample_box_quantile)
+    quantiles = [config.robot_box_quantile] + ([] if config.sample_box_quantile is None
+                                               else [config.sample_box_quantile])
+    boxes = (robot_boxes_from_shards(indexes, quantiles, margin_m=config.robot_box_margin_m)
+             if config.robot_box else [None])
+    box, sample_box = boxes[0], boxes[-1]
     box_tensors = None if sample_box is None else (torch.tensor(sample_box[0]), torch.tensor(sample_box[1]))
     world_coordinates = {} if box is None else {"world_centre_m": tuple((np.add(box[0], box[1]) / 2).tolist()),
                                                 "world_scale_m": float(np.max(np.subtract(box[1], box[0])) / 2)}
