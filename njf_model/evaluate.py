@@ -381,18 +381,76 @@ def _outside_share(records: list[dict]) -> float | None:
     return sum(r["robot_pixels_outside_box"] for r in records) / robot if robot else None
 
 
+HEADLINES = {"depth_error_robot_mm": ("depth", "robot"), "depth_error_all_mm": ("depth", "all"),
+             "depth_median_error_robot_mm": ("depth", "robot", "median_"),
+             "depth_error_robot_outside_box_mm": ("depth", "robot_outside_box"),
+             "flow_error_robot_px": ("flow", "robot"), "flow_error_all_px": ("flow", "all")}
+
+
+def headline_metric(headline: str, ground_truth: bool) -> str:
+    """The per-image record metric a headline averages: against the sim's ground truth where the
+    dataset has it, else against the captured depth and the shard's flow."""
+    if headline not in HEADLINES:
+        raise NjfError(f"unknown headline {headline!r}; choose one of {', '.join(HEADLINES)}")
+    quantity, pixels, *statistic = HEADLINES[headline]
+    statistic = statistic[0] if statistic else ""
+    if quantity == "depth":
+        return f"depth_{'groundtruth' if ground_truth else 'captured'}_{pixels}_{statistic}mm"
+    return f"flow_{'groundtruth' if ground_truth else 'shard'}_{pixels}_px"
+
+
+def _sample_means(records: list[dict], metric: str) -> dict:
+    """(episode, step) -> the model's ``metric`` averaged over that sample's images (NaN-free ones)."""
+    by_sample: dict = {}
+    for r in records:
+        by_sample.setdefault((r["episode"], r["step"]), []).append(r["values"]["model"][metric])
+    means = {}
+    for key, values in by_sample.items():
+        values = np.asarray([np.nan if v is None else v for v in values], dtype=float)
+        if np.isfinite(values).any():
+            means[key] = float(np.nanmean(values))
+    return means
+
+
 def _standard_error_over_samples(records: list[dict], metric: str) -> float | None:
     """The standard error of the model's mean ``metric`` over the evaluated samples: each sample's
     images averaged first, since the images of one sample share its pose and move together (the
     flow error of a sample with large motion is high in every camera). None under two samples."""
-    by_sample: dict = {}
-    for r in records:
-        by_sample.setdefault((r["episode"], r["step"]), []).append(r["values"]["model"][metric])
-    samples = [np.asarray(v, dtype=float) for v in by_sample.values()]
-    means = [np.nanmean(v) for v in samples if np.isfinite(v).any()]
+    means = list(_sample_means(records, metric).values())
     if len(means) < 2:
         return None
     return float(np.std(means, ddof=1) / np.sqrt(len(means)))
+
+
+def paired_difference(document: dict, baseline: dict, headline: str = "depth_error_robot_mm") -> dict:
+    """``document``'s headline minus ``baseline``'s, sample by sample, on the samples both scored.
+
+    Two runs scored on the same samples differ less than either's own standard error suggests,
+    because hard poses are hard for both: the standard error of the per-sample differences is the
+    one that says whether a change helped."""
+    # By the dataset's folder name: the same capture rebuilt elsewhere holds the same samples.
+    for what, read in (("dataset", lambda d: Path(d["dataset"]).name), ("split", lambda d: d["split"]),
+                       ("views", lambda d: d["views"])):
+        if read(document) != read(baseline):
+            raise NjfError(f"the two evaluations differ in {what} ({read(document)} against {read(baseline)}); "
+                           "compare evaluations of the same samples")
+    if document["ground_truth"] != baseline["ground_truth"]:
+        raise NjfError("one evaluation has ground truth and the other has not; evaluate both on the same dataset")
+    metric = headline_metric(headline, document["ground_truth"])
+    ours, theirs = _sample_means(document["records"], metric), _sample_means(baseline["records"], metric)
+    shared = sorted(set(ours) & set(theirs))
+    if not shared:
+        raise NjfError("the two evaluations share no sample; evaluate both with the same --split and --max-samples")
+    differences = np.array([ours[k] - theirs[k] for k in shared])
+    error = float(np.std(differences, ddof=1) / np.sqrt(len(shared))) if len(shared) > 1 else None
+    return {"headline": headline, "metric": metric, "samples": len(shared),
+            "only_in_one": len(set(ours) ^ set(theirs)),
+            "mean": float(np.mean([ours[k] for k in shared])),
+            "baseline_mean": float(np.mean([theirs[k] for k in shared])),
+            "difference": float(differences.mean()), "standard_error": error,
+            "better_samples": int((differences < 0).sum()), "worse_samples": int((differences > 0).sum()),
+            "per_sample": [{"episode": episode, "step": step, "difference": float(d)}
+                           for (episode, step), d in zip(shared, differences)]}
 
 
 def _jacobian_summary(records: list[dict], command_names: list[str]) -> dict | None:
@@ -430,17 +488,7 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
     table = _aggregate(records, evaluator.camera_ids)
     reference = "groundtruth" if evaluator.has_truth else None
 
-    def metric(quantity: str, pixels: str, statistic: str = "") -> str:
-        return (f"depth_{reference or 'captured'}_{pixels}_{statistic}mm" if quantity == "depth"
-                else f"flow_{reference or 'shard'}_{pixels}_px")
-
-    def headline(quantity: str, pixels: str, statistic: str = "") -> float | None:
-        return table[metric(quantity, pixels, statistic)]["model"]["overall"]["mean"]
-
-    headlines = {"depth_error_robot_mm": ("depth", "robot"), "depth_error_all_mm": ("depth", "all"),
-                 "depth_median_error_robot_mm": ("depth", "robot", "median_"),
-                 "depth_error_robot_outside_box_mm": ("depth", "robot_outside_box"),
-                 "flow_error_robot_px": ("flow", "robot"), "flow_error_all_px": ("flow", "all")}
+    metric = {name: headline_metric(name, evaluator.has_truth) for name in HEADLINES}
 
     timing = evaluator.timing
     document = {
@@ -450,9 +498,9 @@ def evaluate(run: Path | str, dataset_root: Path | str | None = None, options: E
         "resolution": list(evaluator.size), "capture_resolution": list(evaluator.capture_size),
         "capture_scale": evaluator.scale, "far_m": model.far, "ground_truth": evaluator.has_truth,
         "sources": evaluator.index["sources"], "headline_reference": reference or "captured depth, shard flow",
-        **{name: headline(*key) for name, key in headlines.items()},
+        **{name: table[metric[name]]["model"]["overall"]["mean"] for name in HEADLINES},
         "robot_outside_box_share": _outside_share(records),
-        "standard_errors": {name: _standard_error_over_samples(records, metric(*key)) for name, key in headlines.items()},
+        "standard_errors": {name: _standard_error_over_samples(records, metric[name]) for name in HEADLINES},
         "metrics": table, "jacobian": _jacobian_summary(jacobians, model.command_names),
         "occlusion_sweep": evaluator.sweep(samples, options.occlusion_ratios) if options.occlusion_ratios else None,
         "timing": {"encode_ms": 1000 * timing["encode_s"] / max(timing["encodes"], 1),

@@ -14,7 +14,9 @@ from conftest import njf, tiny_finger_shards
 from njf_data.jsonio import validate
 from njf_data.shards import ShardIndex
 from njf_data.shards import resample
-from njf_model.evaluate import EpisodeTruth, EvalOptions, black_patches, evaluate, evaluation_samples
+from njf_data.errors import NjfError
+from njf_model.evaluate import (EpisodeTruth, EvalOptions, black_patches, evaluate, evaluation_samples,
+                                  paired_difference)
 from njf_model.evaluate_report import write_report
 from njf_model.inference import TrainedModel, image_pixels
 from njf_model.visualize import LEGEND_HEIGHT, panel_scale
@@ -270,3 +272,34 @@ def test_a_chosen_checkpoint_is_evaluated_and_a_missing_one_is_one_clear_error(r
     assert njf("eval-depth-flow", run, "--step", "4", "--max-samples", "1", "--views", "input", "--json",
                "--out", run / "step-4") == 0
     assert json.loads(capsys.readouterr().out)["checkpoint_step"] == 4
+
+
+def _scored(errors: dict, split: str = "test") -> dict:
+    """An evaluation document holding only what a paired comparison reads: per-image depth errors
+    of the model, by (episode, step)."""
+    records = [{"episode": episode, "step": step, "values": {"model": {"depth_groundtruth_robot_mm": e}}}
+               for (episode, step), images in errors.items() for e in images]
+    return {"dataset": "/somewhere/W", "split": split, "views": "input", "ground_truth": True, "records": records}
+
+
+def test_a_paired_difference_is_taken_sample_by_sample_on_the_shared_samples() -> None:
+    new = _scored({("e1", 0): [4.0, 6.0], ("e2", 1): [10.0, 12.0], ("e3", 0): [3.0, 3.0], ("e9", 0): [50.0]})
+    old = _scored({("e1", 0): [6.0, 6.0], ("e2", 1): [12.0, 14.0], ("e3", 0): [2.0, 4.0]})
+    old["dataset"] = "/elsewhere/W"  # the same capture rebuilt in another folder
+    result = paired_difference(new, old)
+    differences = np.array([5.0 - 6.0, 11.0 - 13.0, 3.0 - 3.0])
+    assert result["samples"] == 3 and result["only_in_one"] == 1
+    assert result["difference"] == pytest.approx(differences.mean())
+    assert result["standard_error"] == pytest.approx(np.std(differences, ddof=1) / np.sqrt(3))
+    assert (result["better_samples"], result["worse_samples"]) == (2, 0)
+    assert result["mean"] == pytest.approx(19 / 3) and result["baseline_mean"] == pytest.approx(22 / 3)
+
+
+def test_a_paired_difference_refuses_evaluations_of_different_samples() -> None:
+    new = _scored({("e1", 0): [4.0]})
+    with pytest.raises(NjfError, match="differ in split"):
+        paired_difference(new, _scored({("e1", 0): [4.0]}, split="train"))
+    with pytest.raises(NjfError, match="share no sample"):
+        paired_difference(new, _scored({("e2", 0): [4.0]}))
+    with pytest.raises(NjfError, match="unknown headline"):
+        paired_difference(new, new, headline="depth")
