@@ -18,6 +18,7 @@ from njf_cli import demo_commands
 from njf_cli.common import AppContext
 from njf_data import __version__
 from njf_data.errors import NjfError
+from njf_model.allocator import keep_freed_memory
 
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "show_default": True, "max_content_width": 100}
 
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the CLI and turn failures into one line and an exit code."""
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
+    keep_freed_memory()  # torch's batches reuse freed memory instead of faulting in fresh pages
     try:
         code = cli.main(args=args, prog_name="njf", standalone_mode=False, obj=AppContext(argv=tuple(args)))
     except click.exceptions.Abort:
