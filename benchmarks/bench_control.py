@@ -38,6 +38,7 @@ from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Referenc
                                    step_latency_s)
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
+from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 
 def main() -> None:
@@ -52,7 +53,11 @@ def main() -> None:
                         help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
     parser.add_argument("--serial-encode", dest="overlap_encode", action="store_false", default=OVERLAP_ENCODE,
                         help="encode after locating the points, not beside it")
+    parser.add_argument("--system-allocator", action="store_true",
+                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
     args = parser.parse_args()
+    if not args.system_allocator:
+        keep_freed_memory()  # as the njf command does
     torch.set_num_threads(args.threads)
     model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96, box_centre_m=(0.0, 0.0, 0.0))
     width, height = model.resolution
@@ -91,6 +96,7 @@ def main() -> None:
             times["total"].append(step_latency_s(t_track, t_ready if encoded is not None else None, out.timings_s))
     median_ms = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     print(json.dumps({"benchmark": "control_loop", "machine": machine(), "load_average": os.getloadavg(),
+                      "system_allocator": args.system_allocator,
                       "threads": args.threads, "tracking": args.tracking,
                       "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
                       "resolution": [width, height], "track_resolution": [tw, th],

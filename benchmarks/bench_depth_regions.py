@@ -34,6 +34,7 @@ from njf_data.errors import NjfError  # noqa: E402
 from njf_model.evaluate import EvalOptions, Evaluator, evaluation_samples, valid_depth  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 from njf_model.train import checkpoint_at  # noqa: E402
+from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 REGIONS = ("silhouette", "depth_edge", "interior")
 DEPTH_EDGE_M = 0.02
@@ -73,6 +74,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=4, help="Samples, spread over the split as eval-depth-flow spreads them.")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    keep_freed_memory()  # whole images are rendered: as the njf command, reuse freed memory
     torch.set_num_threads(args.threads)
     try:
         checkpoint = checkpoint_at(args.run, args.step) if args.step is not None else None

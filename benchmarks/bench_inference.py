@@ -8,7 +8,7 @@ not sampled); otherwise a field of the default configuration with untrained weig
 ``--commands`` channels and a random image before a box in front of the camera. The JSON names the
 share of the image's rays that cross the box (``box_ray_fraction``): only those are sampled.
 
-    PYTHONPATH=. python benchmarks/bench_inference.py [--run RUN] [--repeats 3] [--threads N]
+    PYTHONPATH=. python benchmarks/bench_inference.py [--run RUN] [--repeats 3] [--threads N] [--chunk RAYS]
 
 Prints one JSON object naming the machine.
 """
@@ -34,7 +34,8 @@ from njf_model.field import FieldConfig, NeuralJacobianField  # noqa: E402
 from njf_model.bounds import ray_bounds  # noqa: E402
 from njf_model.cameras import pixel_rays  # noqa: E402
 from njf_model.evaluate import evaluation_samples  # noqa: E402
-from njf_model.inference import TrainedModel, image_pixels  # noqa: E402
+from njf_model.inference import RENDER_CHUNK_RAYS, TrainedModel, image_pixels  # noqa: E402
+from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 
 def default_model(commands: int, width: int, height: int, box_centre_m=(0.0, 0.0, 0.6)) -> TrainedModel:
@@ -70,7 +71,13 @@ def main() -> None:
     parser.add_argument("--commands", type=int, default=6, help="Command channels of the default field.")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice).")
+    parser.add_argument("--chunk", type=int, default=RENDER_CHUNK_RAYS,
+                        help=f"Rays rendered at a time (default: the API's, {RENDER_CHUNK_RAYS}).")
+    parser.add_argument("--system-allocator", action="store_true",
+                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
     args = parser.parse_args()
+    if not args.system_allocator:
+        keep_freed_memory()  # as the njf command does
     if args.threads:
         torch.set_num_threads(args.threads)
     width, height = 128, 96
@@ -97,14 +104,15 @@ def main() -> None:
     encoding = model.encode(image, K, pose, command)
     result = {
         "benchmark": "inference", "machine": machine(), "threads": torch.get_num_threads(),
+        "system_allocator": args.system_allocator,
         "model": str(args.run) if args.run else "default config, untrained weights",
         "resolution": [width, height], "input_resolution": list(model.input_resolution),
         "rays_per_image": width * height, "box_ray_fraction": round(float(hit.float().mean()), 4),
-        "samples_per_ray": model.coarse + model.fine, "commands": len(model.command_names),
+        "samples_per_ray": model.coarse + model.fine, "commands": len(model.command_names), "chunk_rays": args.chunk,
         "encode_ms": timed(lambda: model.encode(image, K, pose, command), args.repeats),
-        "render_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels), args.repeats),
-        "render_with_flow_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels, delta=delta),
-                                               args.repeats),
+        "render_ms_per_image": timed(lambda: model.render(encoding, K, pose, pixels, chunk=args.chunk), args.repeats),
+        "render_with_flow_ms_per_image": timed(
+            lambda: model.render(encoding, K, pose, pixels, delta=delta, chunk=args.chunk), args.repeats),
     }
     result["rays_per_s"] = result["rays_per_image"] / (result["render_with_flow_ms_per_image"] / 1000)
     print(json.dumps(result, indent=2))

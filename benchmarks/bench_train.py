@@ -26,6 +26,7 @@ from machine import machine  # noqa: E402
 
 from njf_model.config import load_config, to_json  # noqa: E402
 from njf_model.train import train  # noqa: E402
+from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 
 class Timer:
@@ -53,7 +54,11 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3, help="steps not timed")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--system-allocator", action="store_true",
+                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
     args = parser.parse_args()
+    if not args.system_allocator:
+        keep_freed_memory()  # as the njf command does
     if not 0 < args.warmup < args.steps:
         raise SystemExit(f"--warmup {args.warmup} must be at least 1 and under --steps {args.steps}")
     config = load_config(None, [f"steps={args.steps}", "log_every=1", f"checkpoint_every={10 ** 9}",
@@ -66,6 +71,7 @@ def main() -> None:
     box_ray_fraction = sum(timer.box_ray_fractions) / len(timer.box_ray_fractions)
     print(json.dumps({
         "benchmark": "train_throughput", "machine": machine(), "threads": args.threads, "warmup_steps": args.warmup,
+        "system_allocator": args.system_allocator,
         "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
         "rays_per_step": config.batch_size * config.rays_per_image,
         "samples_per_ray": config.coarse_samples + config.fine_samples,

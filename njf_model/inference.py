@@ -30,6 +30,11 @@ from njf_model.field import BEFORE_SETTINGS_EXISTED, Encoding, FieldConfig, Fiel
 from njf_model.render import render_coarse_to_fine
 from njf_model.train import latest_checkpoint
 
+# Rays rendered at a time: each layer's activations then take about 25 MB at the default 80
+# samples a ray, under the 32 MB up to which glibc can keep freed blocks for reuse
+# (njf_model.allocator); 4096 rays made every block a fresh mapping, and half of a render page faults.
+RENDER_CHUNK_RAYS = 1024
+
 
 def _tensor(value, dtype=torch.float32) -> torch.Tensor:
     return value.to(dtype) if isinstance(value, torch.Tensor) else torch.as_tensor(np.asarray(value), dtype=dtype)
@@ -142,8 +147,10 @@ class TrainedModel:
         return self.field.query(encoding, _tensor(points)[None])
 
     @torch.no_grad()
-    def render(self, encoding: Encoding, K, world_from_camera, pixels, *, delta=None, chunk: int = 4096) -> Rendered:
-        """Render the rays through ``pixels`` (N, 2) of a camera (K, world_from_camera).
+    def render(self, encoding: Encoding, K, world_from_camera, pixels, *, delta=None,
+               chunk: int = RENDER_CHUNK_RAYS) -> Rendered:
+        """Render the rays through ``pixels`` (N, 2) of a camera (K, world_from_camera), ``chunk`` rays
+        at a time.
 
         Rays that miss the robot box are not sampled at all: they render nothing (opacity 0,
         depth at their far end, no motion).
