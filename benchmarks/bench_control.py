@@ -33,12 +33,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bench_inference import default_model  # noqa: E402
-from machine import machine  # noqa: E402
+from machine import add_allocator_option, apply_allocator_option, machine  # noqa: E402
 from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Reference, Views, locate,  # noqa: E402
                                    step_latency_s)
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
-from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 
 def main() -> None:
@@ -53,11 +52,9 @@ def main() -> None:
                         help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
     parser.add_argument("--serial-encode", dest="overlap_encode", action="store_false", default=OVERLAP_ENCODE,
                         help="encode after locating the points, not beside it")
-    parser.add_argument("--system-allocator", action="store_true",
-                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
+    add_allocator_option(parser)
     args = parser.parse_args()
-    if not args.system_allocator:
-        keep_freed_memory()  # as the njf command does
+    apply_allocator_option(args)
     torch.set_num_threads(args.threads)
     model = TrainedModel.load(args.run) if args.run else default_model(6, 128, 96, box_centre_m=(0.0, 0.0, 0.0))
     width, height = model.resolution

@@ -28,14 +28,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from machine import machine  # noqa: E402
+from machine import add_allocator_option, apply_allocator_option, machine  # noqa: E402
 from njf_model.config import TrainConfig  # noqa: E402
 from njf_model.field import FieldConfig, NeuralJacobianField  # noqa: E402
 from njf_model.bounds import ray_bounds  # noqa: E402
 from njf_model.cameras import pixel_rays  # noqa: E402
 from njf_model.evaluate import evaluation_samples  # noqa: E402
 from njf_model.inference import RENDER_CHUNK_RAYS, TrainedModel, image_pixels  # noqa: E402
-from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 
 def default_model(commands: int, width: int, height: int, box_centre_m=(0.0, 0.0, 0.6)) -> TrainedModel:
@@ -73,11 +72,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice).")
     parser.add_argument("--chunk", type=int, default=RENDER_CHUNK_RAYS,
                         help=f"Rays rendered at a time (default: the API's, {RENDER_CHUNK_RAYS}).")
-    parser.add_argument("--system-allocator", action="store_true",
-                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
+    add_allocator_option(parser)
     args = parser.parse_args()
-    if not args.system_allocator:
-        keep_freed_memory()  # as the njf command does
+    apply_allocator_option(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     width, height = 128, 96

@@ -22,11 +22,10 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from machine import machine  # noqa: E402
+from machine import add_allocator_option, apply_allocator_option, machine  # noqa: E402
 
 from njf_model.config import load_config, to_json  # noqa: E402
 from njf_model.train import train  # noqa: E402
-from njf_model.allocator import keep_freed_memory  # noqa: E402
 
 
 class Timer:
@@ -54,11 +53,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3, help="steps not timed")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--set", dest="overrides", action="append", default=[])
-    parser.add_argument("--system-allocator", action="store_true",
-                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
+    add_allocator_option(parser)
     args = parser.parse_args()
-    if not args.system_allocator:
-        keep_freed_memory()  # as the njf command does
+    apply_allocator_option(args)
     if not 0 < args.warmup < args.steps:
         raise SystemExit(f"--warmup {args.warmup} must be at least 1 and under --steps {args.steps}")
     config = load_config(None, [f"steps={args.steps}", "log_every=1", f"checkpoint_every={10 ** 9}",

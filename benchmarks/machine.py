@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
+
+from njf_model.allocator import keep_freed_memory
 
 
 # The vector instruction sets that decide much of torch's CPU speed. The development VM has come as an
@@ -23,3 +26,16 @@ def machine() -> dict:
     return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
             "simd": [flag for flag in SIMD_FLAGS if flag in flags], "python": platform.python_version(),
             "system": f"{platform.system()} {platform.release()}"}
+
+
+def add_allocator_option(parser: argparse.ArgumentParser) -> None:
+    """``--system-allocator``, for a benchmark that times what the njf command runs."""
+    parser.add_argument("--system-allocator", action="store_true",
+                        help="Leave glibc's malloc thresholds alone (njf raises them; njf_model.allocator).")
+
+
+def apply_allocator_option(args: argparse.Namespace) -> None:
+    """Raise glibc's thresholds as the njf command does, unless ``--system-allocator`` was given."""
+    if not args.system_allocator:
+        keep_freed_memory()
+

@@ -3,7 +3,7 @@
 torch on the CPU takes each tensor from the C library's malloc. glibc serves large blocks with
 fresh pages from the kernel and hands freed memory back as soon as a few MB lie free at the top
 of its heap, so a batch whose activations are tens of MB faults in every page again on every
-layer: rendering one 128x96 image took 440,000-2,100,000 page faults, half its time
+layer: rendering one 128x96 image 4096 rays at a time took 0.8-2.1 million page faults, half its time
 (docs/benchmarks.md, "Page faults"). Raising glibc's two thresholds keeps blocks up to 32 MB in
 the heap and freed memory in the process. The peak memory is what it was; the resident size
 stops shrinking after a peak.
