@@ -67,6 +67,8 @@ class TrainProgress:
 @click.option("--steps", type=click.IntRange(min=1), help="Training steps (overrides the config).")
 @click.option("--seed", type=int, help="Seed of every random choice (overrides the config).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
+@click.option("--threads", type=click.IntRange(min=1),
+              help="Torch threads for this invocation, also on --resume (overrides the config's `threads`).")
 @click.option("--until", type=click.IntRange(min=1), help="Stop (with a checkpoint) at this step; resume later.")
 @click.option("--allow-stale", is_flag=True, help="Train even if the shards are stale.")
 @click.option("--quiet", is_flag=True, help="No progress output.")
@@ -74,19 +76,20 @@ class TrainProgress:
 @click.pass_obj
 def train(app: AppContext, dataset: Path, run: Path, also: tuple[Path, ...], config_file: Path | None,
           overrides: tuple[str, ...],
-          steps: int | None, seed: int | None, resume: bool, until: int | None, allow_stale: bool, quiet: bool,
-          as_json: bool) -> None:
+          steps: int | None, seed: int | None, resume: bool, threads: int | None, until: int | None,
+          allow_stale: bool, quiet: bool, as_json: bool) -> None:
     """Train a Neural Jacobian Field on DATASET's shards (and any --also datasets') into the run folder --out."""
     from njf_model.config import load_config
     from njf_model.train import train as run_training
 
     if resume and (config_file or overrides or steps or seed is not None):
         raise click.UsageError("a resumed run keeps the configuration it was started with; drop "
-                               "--config/--set/--steps/--seed (use --until to stop early)")
+                               "--config/--set/--steps/--seed (use --until to stop early, --threads for the machine)")
     settings = list(overrides) + ([f"steps={steps}"] if steps else []) + ([f"seed={seed}"] if seed is not None else [])
     config = load_config(config_file, settings)
     summary = run_training(dataset, run, config, resume=resume, until=until, allow_stale=allow_stale,
-                           progress=TrainProgress(quiet or as_json), also=also)
+                           progress=TrainProgress(quiet or as_json), also=also,
+                           threads=threads)
     if as_json:
         print_json(summary)
     else:

@@ -253,9 +253,11 @@ def latest_checkpoint(run: Path) -> Path | None:
 
 def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, resume: bool = False,
           until: int | None = None, allow_stale: bool = False, progress=None,
-          also: Sequence[Path | str] = ()) -> dict:
+          also: Sequence[Path | str] = (), threads: int | None = None) -> dict:
     """Train (or resume) the run in ``run`` on the dataset's shards, and those of the ``also``
-    datasets (more captures of the same robot and rig) pooled with them; return a summary."""
+    datasets (more captures of the same robot and rig) pooled with them; return a summary.
+    ``threads``, if given, replaces the config's torch thread count, also on resume: it is the
+    machine's setting, not the model's (float sums may then differ in their last bits)."""
     datasets, indexes = _shard_sets([dataset_root, *also], allow_stale)
     dataset, also_roots = datasets[0], [str(d.root.resolve()) for d in datasets[1:]]
     run = Path(run)
@@ -281,6 +283,10 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
                            f"{' '.join(also_roots) or '(none)'}; resume it with the datasets it started with")
     elif latest_checkpoint(run) is not None:
         raise NjfError(f"{run} already holds a run; pass --resume to continue it, or choose a new --out")
+    if threads is not None:
+        if threads < 1:
+            raise NjfError(f"threads={threads}: give at least 1 thread")
+        config.threads = threads
     if config.threads:
         torch.set_num_threads(config.threads)
 

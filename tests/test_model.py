@@ -277,6 +277,21 @@ def test_stopped_and_resumed_run_equals_an_uninterrupted_one(shards: Path, train
         assert torch.equal(whole[name], resumed[name]), name
 
 
+def test_threads_can_change_on_resume_and_the_checkpoint_records_them(shards: Path, tmp_path: Path) -> None:
+    run = tmp_path / "other-machine"
+    before = torch.get_num_threads()
+    try:
+        assert njf("train", shards, "--out", run, "--steps", "4", *TINY, "--set", "threads=2", "--until", "2",
+                   "--quiet") == 0
+        assert njf("train", shards, "--out", run, "--resume", "--threads", "1", "--quiet") == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    final = torch.load(run / "checkpoints/step-000004.pt", weights_only=False)
+    assert final["config"]["threads"] == 1 and final["step"] == 4
+    assert njf("train", shards, "--out", tmp_path / "none", "--steps", "2", *TINY, "--threads", "0", "--quiet") == 2
+
+
 def test_a_run_stopped_after_its_checkpoint_resumes_with_one_metrics_row_per_step(shards: Path, tmp_path: Path) -> None:
     run = tmp_path / "stopped-late"
     assert njf("train", shards, "--out", run, "--steps", "40", *TINY, "--until", "20", "--quiet") == 0
