@@ -88,8 +88,7 @@ def train(app: AppContext, dataset: Path, run: Path, also: tuple[Path, ...], con
     settings = list(overrides) + ([f"steps={steps}"] if steps else []) + ([f"seed={seed}"] if seed is not None else [])
     config = load_config(config_file, settings)
     summary = run_training(dataset, run, config, resume=resume, until=until, allow_stale=allow_stale,
-                           progress=TrainProgress(quiet or as_json), also=also,
-                           threads=threads)
+                           progress=TrainProgress(quiet or as_json), also=also, threads=threads)
     if as_json:
         print_json(summary)
     else:

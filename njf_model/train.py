@@ -26,7 +26,7 @@ import os
 import random
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -286,7 +286,7 @@ def train(dataset_root: Path | str, run: Path | str, config: TrainConfig, *, res
     if threads is not None:
         if threads < 1:
             raise NjfError(f"threads={threads}: give at least 1 thread")
-        config.threads = threads
+        config = replace(config, threads=threads)  # a copy: the caller's config stays as it was given
     if config.threads:
         torch.set_num_threads(config.threads)
 
