@@ -2,7 +2,7 @@
 on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
-        [--scenario clean] [--track-scale S] [--max-advance N] [--targets 2d|3d] [--set NAME=VALUE]
+        [--scenario clean] [--track-scale S] [--max-advance N] [--live-check-px D] [--targets 2d|3d] [--set NAME=VALUE]
         [--no-baseline] [--tracking lk|lk-plain] [--refine-levels N] [--serial-encode]
 
 One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame,
@@ -11,7 +11,8 @@ lk-plain`` without the refinement; ``--refine-levels`` sets over how many scales
 ``--serial-encode`` encodes each frame after its points are located, not beside it);
 ``--track-scale`` overrides the task's tracking resolution (its ``track_scale``, else 2.5 times the
 run's), ``--max-advance`` the task's ``max_advance`` (the most reference steps advanced on one
-frame), ``--targets`` the task's targets (image points or the reference points lifted to the world),
+frame), ``--live-check-px`` the task's ``live_check_px`` (reference matches the live video contradicts
+by more than that are not seen; 0: off), ``--targets`` the task's targets (image points or the reference points lifted to the world),
 ``--set NAME=VALUE`` changes a ControlParams field as in benchmarks/bench_tracker_tolerance.py. The
 loops' spread is large (10-20 mm on poppy), so compare means over the same seeds. Prints one JSON
 object naming the machine; evaluation only.
@@ -41,6 +42,8 @@ def main() -> None:
     parser.add_argument("--scenario", default="clean", choices=SCENARIOS)
     parser.add_argument("--track-scale", type=float, help="tracking resolution / the run's [default: the task's]")
     parser.add_argument("--max-advance", type=int, help="most reference steps advanced per frame [default: the task's]")
+    parser.add_argument("--live-check-px", type=float,
+                        help="judge reference matches against the live video beyond this many px [default: the task's]")
     parser.add_argument("--targets", choices=TARGET_KINDS, help="image or world targets [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
@@ -58,7 +61,7 @@ def main() -> None:
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking=args.tracking,
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
-                              max_advance=args.max_advance, targets=args.targets, refine_levels=args.refine_levels,
+                              max_advance=args.max_advance, live_check_px=args.live_check_px, targets=args.targets, refine_levels=args.refine_levels,
                               overlap_encode=args.overlap_encode)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
@@ -68,7 +71,8 @@ def main() -> None:
               "seeds": seeds, "tracking": args.tracking,
               "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
               "targets": document["targets"], "track_scale": args.track_scale,
-              "max_advance": document["max_advance"], "track_resolution": document["track_resolution"],
+              "max_advance": document["max_advance"], "live_check_px": document["live_check_px"],
+              "track_resolution": document["track_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
     if "broyden" in controllers:

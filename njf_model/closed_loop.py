@@ -12,7 +12,9 @@ kept where the robot moves. At run time the current position of every reference 
 by tracking it from the current reference frame into the live frame (pyramidal Lucas-Kanade on the
 points, checked by tracking back: a point that does not return within ``fb_px`` is not visible; then,
 where the run's field has rendered the robot's mask in the reference frame, refined on the window's
-robot pixels only, :mod:`njf_data.motion.masked_lk`), so the desired motion never accumulates chaining drift. The loop first brings the robot to the reference's first
+robot pixels only, :mod:`njf_data.motion.masked_lk`; with the task's ``live_check_px``, a match the
+live video contradicts is not seen on that frame, :func:`wrong_matches`), so the desired motion never
+accumulates chaining drift. The loop first brings the robot to the reference's first
 frame, then advances one reference step whenever the RMS desired motion is under the task's
 ``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``; with
 ``final_patience`` it also stops once the last step's RMS has stopped falling.
@@ -91,6 +93,11 @@ class Task:
     # such a loop once its reading has levelled out. Off in poppy's tasks: a loop that holds for tens
     # of steps and then moves on is stopped in its hold (docs/control-history.md, thirty-ninth session).
     final_patience: int = 0
+    # Check each reference match against where the live video takes the point (0: off): a match more
+    # than this many model px from where the point, followed from the previous frame, is now, and poor
+    # on its robot pixels, is not seen on this frame (:func:`wrong_matches`). The tracker can match a
+    # hand turned another way onto its template; the live video shows where the hand went.
+    live_check_px: float = 0.0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -112,13 +119,17 @@ class Task:
             middles = (commands[:-1] + commands[1:]) / 2
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
-                "advance_after", "final_patience", "points", "track_scale", "description"}
+                "advance_after", "final_patience", "live_check_px", "points", "track_scale", "description"}
         for key, zero in (("advance_after", "never move on unreached"), ("final_patience", "stop on final_px only")):
             value = data.get(key, 0)
             # bool is an int in Python, but `true` here is a mistake, not one command
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise NjfError(f"task {data.get('name')}: {key}={value!r} must be a whole "
                                f"number of commands, 0 ({zero}) or more")
+        check = data.get("live_check_px", 0.0)
+        if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
+            raise NjfError(f"task {data.get('name')}: live_check_px={check!r} must be a distance in model "
+                           "pixels, 0 (no check) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -601,6 +612,40 @@ def locate(reference: Reference, k: int, live_gray: np.ndarray, views: Views, fb
     return views.to_model(positions), ok
 
 
+# A far match counts wrong only above this weighted template residual (RMS grey levels over the
+# window's robot pixels): at the end of poppy's square loops, matches more than a pixel from the truth
+# read 30-57, those within 0.3 px mostly 3-11 (docs/control-history.md, forty-second session).
+LIVE_CHECK_RESIDUAL = 25.0
+
+
+def wrong_matches(reference: Reference, k: int, live_gray: np.ndarray, views: Views, points: np.ndarray,
+                  visible: np.ndarray, previous: tuple, max_px: float, levels: int | None = None) -> np.ndarray:
+    """(N,) bool: the reference matches (``points`` model px, ``visible``) that the live video
+    contradicts. Each point the loop held on the previous frame (``previous``: its tracking-resolution
+    gray frame, positions model px, held) is followed into this one by pyramidal Lucas-Kanade, checked
+    by tracking back within a model pixel; a match more than ``max_px`` model px from where it was
+    followed to, whose weighted template residual is over LIVE_CHECK_RESIDUAL, is wrong. Points not
+    held on the previous frame cannot be followed and are not judged. Needs the reference's masks
+    (the residual counts robot pixels); without them nothing is judged wrong."""
+    previous_gray, previous_points, held = previous
+    wrong = np.zeros(len(points), bool)
+    rows = np.flatnonzero(visible & held)
+    if rows.size == 0 or reference.masks is None:
+        return wrong
+    start = views.to_track(previous_points[rows]).astype(np.float32).reshape(-1, 1, 2)
+    ahead, found, _ = cv2.calcOpticalFlowPyrLK(previous_gray, live_gray, start, None, **LK_PARAMS)
+    back, found_back, _ = cv2.calcOpticalFlowPyrLK(live_gray, previous_gray, ahead, None, **LK_PARAMS)
+    round_trip = np.linalg.norm(back.reshape(-1, 2) - start.reshape(-1, 2), axis=1)
+    followed = (found.ravel() == 1) & (found_back.ravel() == 1) & (round_trip < views.scale)
+    predicted = views.to_model(ahead.reshape(-1, 2))
+    far = rows[followed & (np.linalg.norm(points[rows] - predicted, axis=1) > max_px)]
+    if far.size:
+        templates = _templates(reference, k, views, MASK_PYRAMID_LEVELS if levels is None else levels)[0]
+        poor = residuals(templates, live_gray, views.to_track(points[far]), far) > LIVE_CHECK_RESIDUAL
+        wrong[far[poor]] = True
+    return wrong
+
+
 # --- the loop --------------------------------------------------------------------------------
 
 @dataclass
@@ -689,6 +734,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     held = 0  # commands sent towards the current reference step
     lowest, since_lowest = np.inf, 0  # at the last reference step: its lowest RMS, and commands since
     prior = None  # where the tracker found the points on the previous frame (with CARRY_PRIOR)
+    last_frame = None  # the previous frame (tracking gray, positions, held) for the task's live check
     # A worker for the encoder, with the torch threads the loop has (set per thread).
     encoder = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(torch.get_num_threads(),)) \
         if njf is not None and overlap_encode else None
@@ -708,6 +754,11 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             points, visible = (truth if tracking == "oracle"
                                else locate(reference, k, live_gray, views, prior=prior, levels=refine_levels))
             prior = (points, visible) if CARRY_PRIOR else None
+            if task.live_check_px and tracking != "oracle":
+                if last_frame is not None:
+                    visible = visible & ~wrong_matches(reference, k, live_gray, views, points, visible, last_frame,
+                                                       task.live_check_px, refine_levels)
+                last_frame = (live_gray, points, visible)
             # the points that could be seen: those the field shows on the robot in this reference frame
             on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
             if on_robot is not None:

@@ -453,6 +453,35 @@ def test_a_wrong_prior_does_not_move_a_point_the_tracker_found() -> None:
         np.testing.assert_allclose(with_prior, found, atol=1e-3)
 
 
+def test_the_live_check_drops_a_poor_match_where_the_live_video_disagrees() -> None:
+    from njf_model.closed_loop import Views, wrong_matches
+    from tests.test_masked_lk import bar_scene
+
+    views = Views((32, 24), (128, 96))
+    before, after = np.array([2.0, 1.0]), np.array([3.0, 1.5])  # tracking pixels: the bar on two live frames
+    # the bar scene's contrast stretched fourfold (its grey levels spread 14 about 128), so that a window
+    # off the bar differs from its template by more than LIVE_CHECK_RESIDUAL, as in poppy's frames
+    stretch = lambda image: np.clip((image - 128.0) * 4 + 128, 0, 255)  # noqa: E731
+    frame, bar = bar_scene((0.0, 0.0), left=52, width=16)
+    previous, live = (stretch(bar_scene(shift, left=52, width=16)[0]).astype(np.uint8) for shift in (before, after))
+    points = np.array([[x, y] for x in np.arange(56.0, 65.0, 4.0) for y in (30.0, 40.0, 50.0, 60.0)])
+    reference = _bar_reference(views, stretch(frame), bar, points)
+    held = (previous, views.to_model(points + before), np.ones(len(points), bool))
+    seen = np.ones(len(points), bool)
+    right = views.to_model(points + after)
+    assert not wrong_matches(reference, 0, live, views, right, seen, held, 1.0).any()
+    # matches 12 tracking pixels (3 model px) to the left: half on the table, far from where the
+    # live video took the points
+    off = right - [3.0, 0.0]
+    assert wrong_matches(reference, 0, live, views, off, seen, held, 1.0).all()
+    # within the allowed distance, unseen on this frame, or not held on the last: not judged
+    assert not wrong_matches(reference, 0, live, views, off, seen, held, 4.0).any()
+    assert not wrong_matches(reference, 0, live, views, off, ~seen, held, 1.0).any()
+    assert not wrong_matches(reference, 0, live, views, off, seen, held[:2] + (~seen,), 1.0).any()
+    # without the reference's masks there is no residual on robot pixels to judge by
+    assert not wrong_matches(replace(reference, masks=None), 0, live, views, off, seen, held, 1.0).any()
+
+
 # --- the closed loop with a tiny trained finger run ---------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -517,6 +546,22 @@ def test_max_advance_limits_the_reference_steps_advanced_on_one_frame(finger_run
     assert ahead[1] == 1
 
 
+def test_the_tasks_live_check_runs_in_the_loop_and_is_reported(finger_run, tmp_path: Path, monkeypatch) -> None:
+    import njf_model.closed_loop as closed_loop
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    calls = []
+    judge = closed_loop.wrong_matches
+    monkeypatch.setattr(closed_loop, "wrong_matches", lambda *a, **k: calls.append(1) or judge(*a, **k))
+    task = str(write_task(tmp_path, max_steps=4))
+    for check in (0.0, 0.5):
+        document, _ = control(run, task, dataset=dataset, controllers=("njf",), live_check_px=check)
+        assert document["live_check_px"] == check and document["scenarios"]["clean"]["steps"] >= 1
+        # judged on every frame after the first while on, never while off
+        assert (len(calls) > 0) == (check > 0)
+
+
 def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, tmp_path: Path) -> None:
     from njf_data.errors import NjfError
     from njf_model.closed_loop import Task
@@ -540,6 +585,9 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
         Task.from_json(json.loads(write_task(tmp_path, advance_after=-1).read_text()))
     with pytest.raises(NjfError, match="advance_after=True must be a whole number"):
         Task.from_json(json.loads(write_task(tmp_path, advance_after=True).read_text()))
+    for bad in (-1, True, "1"):
+        with pytest.raises(NjfError, match=f"live_check_px={bad!r} must be a distance"):
+            Task.from_json(json.loads(write_task(tmp_path, live_check_px=bad).read_text()))
     with pytest.raises(NjfError, match="targets='world' must be one of 2d, 3d"):
         Task.from_json(json.loads(write_task(tmp_path, targets="world").read_text()))
 
