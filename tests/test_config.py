@@ -88,7 +88,7 @@ def test_a_missing_config_file_says_to_check_the_path(tmp_path: Path) -> None:
 
 def test_the_shipped_accuracy_recipe_is_the_documented_command_line() -> None:
     recipe = Path(__file__).parent.parent / "examples" / "train-poppy-accuracy.yaml"
-    command_line = ["steps=8000", "background_probability=0", "patch_probability=0", "input_view_fraction=0.75",
+    command_line = ["steps=11000", "background_probability=0", "patch_probability=0", "input_view_fraction=0.75",
                     "sample_box_quantile=0.001",
                     "threads=2"]
     assert load_config(recipe) == load_config(None, command_line)
