@@ -41,8 +41,12 @@ def _faults_once_warm(mode: str) -> int:
 def test_freed_activations_are_reused_instead_of_faulted_in_again() -> None:
     plain, kept = _faults_once_warm("plain"), _faults_once_warm("keep")
     pages_of_one_layer = 1024 * 64 * 96 * 4 // 4096
-    assert plain > pages_of_one_layer  # glibc alone gives the pages back and faults them in again
-    assert kept < pages_of_one_layer // 10
+    # glibc alone gives the pages back and faults them in again: usually about eight layers' worth
+    # of pages here (49,024), but one CI run beside an evaluation counted an eighth of that (6,144:
+    # how many faults a page-in takes depends on the kernel's state), so the premise asks only for a
+    # tenth of one layer
+    assert plain > pages_of_one_layer // 10
+    assert kept < pages_of_one_layer // 10 and kept * 10 < plain
 
 
 def test_the_njf_command_sets_it(monkeypatch) -> None:
