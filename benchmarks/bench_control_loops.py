@@ -61,8 +61,8 @@ def main() -> None:
     for seed in seeds:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking=args.tracking,
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
-                              max_advance=args.max_advance, live_check_px=args.live_check_px, targets=args.targets, refine_levels=args.refine_levels,
-                              overlap_encode=args.overlap_encode)
+                              max_advance=args.max_advance, live_check_px=args.live_check_px, targets=args.targets,
+                              refine_levels=args.refine_levels, overlap_encode=args.overlap_encode)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
             print(json.dumps({"controller": name} | loops[name][-1]), file=sys.stderr, flush=True)

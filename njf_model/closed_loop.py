@@ -111,6 +111,11 @@ class Task:
         if self.targets not in TARGET_KINDS:
             raise NjfError(f"task {self.name}: targets={self.targets!r} must be one of "
                            f"{', '.join(TARGET_KINDS)} (image points or world points)")
+        # likewise a live_check_px given to control(...) as an override
+        check = self.live_check_px
+        if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
+            raise NjfError(f"task {self.name}: live_check_px={check!r} must be a distance in model "
+                           "pixels, 0 (no check) or more")
 
     @classmethod
     def from_json(cls, data: dict) -> Task:
@@ -126,10 +131,6 @@ class Task:
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise NjfError(f"task {data.get('name')}: {key}={value!r} must be a whole "
                                f"number of commands, 0 ({zero}) or more")
-        check = data.get("live_check_px", 0.0)
-        if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
-            raise NjfError(f"task {data.get('name')}: live_check_px={check!r} must be a distance in model "
-                           "pixels, 0 (no check) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -519,15 +520,21 @@ LK_PARAMS = {"winSize": (21, 21), "maxLevel": 3,
 def _track_from(reference: Reference, k: int, live_gray: np.ndarray, views: Views, rows: np.ndarray, fb_px: float):
     """Lucas-Kanade from reference frame k into the live frame and back for the points ``rows``:
     (positions (R, 2) tracking px, passed (R,))."""
-    ref = np.ascontiguousarray(reference.gray[k])
-    queries = views.to_track(reference.tracks[rows, k]).astype(np.float32).reshape(-1, 1, 2)
-    live, found, _ = cv2.calcOpticalFlowPyrLK(ref, live_gray, queries, None, **LK_PARAMS)
-    back, found_back, _ = cv2.calcOpticalFlowPyrLK(live_gray, ref, live, None, **LK_PARAMS)
+    live, passed = _there_and_back(np.ascontiguousarray(reference.gray[k]), live_gray,
+                                   views.to_track(reference.tracks[rows, k]), fb_px * views.scale)
     height, width = live_gray.shape
-    live = live.reshape(-1, 2)
     inside = (live[:, 0] >= 0) & (live[:, 0] <= width - 1) & (live[:, 1] >= 0) & (live[:, 1] <= height - 1)
-    round_trip = np.linalg.norm(back.reshape(-1, 2) - queries.reshape(-1, 2), axis=1)
-    return live, (found.ravel() == 1) & (found_back.ravel() == 1) & inside & (round_trip < fb_px * views.scale)
+    return live, passed & inside
+
+
+def _there_and_back(source_gray: np.ndarray, live_gray: np.ndarray, queries: np.ndarray, limit_px: float):
+    """Pyramidal Lucas-Kanade from ``source_gray`` into ``live_gray`` for ``queries`` (R, 2) and back:
+    (positions (R, 2), passed (R,): found both ways and back within ``limit_px``); tracking px."""
+    start = np.asarray(queries, np.float32).reshape(-1, 1, 2)
+    live, found, _ = cv2.calcOpticalFlowPyrLK(source_gray, live_gray, start, None, **LK_PARAMS)
+    back, found_back, _ = cv2.calcOpticalFlowPyrLK(live_gray, source_gray, live, None, **LK_PARAMS)
+    round_trip = np.linalg.norm(back.reshape(-1, 2) - start.reshape(-1, 2), axis=1)
+    return live.reshape(-1, 2), (found.ravel() == 1) & (found_back.ravel() == 1) & (round_trip < limit_px)
 
 
 MASK_WINDOW_PX = 6  # half-width of the weighted windows, tracking pixels
@@ -632,12 +639,8 @@ def wrong_matches(reference: Reference, k: int, live_gray: np.ndarray, views: Vi
     rows = np.flatnonzero(visible & held)
     if rows.size == 0 or reference.masks is None:
         return wrong
-    start = views.to_track(previous_points[rows]).astype(np.float32).reshape(-1, 1, 2)
-    ahead, found, _ = cv2.calcOpticalFlowPyrLK(previous_gray, live_gray, start, None, **LK_PARAMS)
-    back, found_back, _ = cv2.calcOpticalFlowPyrLK(live_gray, previous_gray, ahead, None, **LK_PARAMS)
-    round_trip = np.linalg.norm(back.reshape(-1, 2) - start.reshape(-1, 2), axis=1)
-    followed = (found.ravel() == 1) & (found_back.ravel() == 1) & (round_trip < views.scale)
-    predicted = views.to_model(ahead.reshape(-1, 2))
+    ahead, followed = _there_and_back(previous_gray, live_gray, views.to_track(previous_points[rows]), views.scale)
+    predicted = views.to_model(ahead)
     far = rows[followed & (np.linalg.norm(points[rows] - predicted, axis=1) > max_px)]
     if far.size:
         templates = _templates(reference, k, views, MASK_PYRAMID_LEVELS if levels is None else levels)[0]

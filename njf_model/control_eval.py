@@ -98,8 +98,6 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     task = replace(task, **({"max_steps": max_steps} if max_steps else {}), **({"targets": targets} if targets else {}),
                    **({"max_advance": max_advance} if max_advance is not None else {}),
                    **({"live_check_px": live_check_px} if live_check_px is not None else {}))
-    if task.live_check_px < 0:
-        raise NjfError(f"live_check_px {task.live_check_px} must be 0 (no check) or more model pixels")
     capture = manifest.cameras[0]
     camera = camera or task.camera
     size = tuple(model.resolution)

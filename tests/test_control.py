@@ -558,7 +558,7 @@ def test_the_tasks_live_check_runs_in_the_loop_and_is_reported(finger_run, tmp_p
     for check in (0.0, 0.5):
         document, _ = control(run, task, dataset=dataset, controllers=("njf",), live_check_px=check)
         assert document["live_check_px"] == check and document["scenarios"]["clean"]["steps"] >= 1
-        # judged on every frame after the first while on, never while off
+        # judged while on, never while off
         assert (len(calls) > 0) == (check > 0)
 
 
