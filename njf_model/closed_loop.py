@@ -111,7 +111,13 @@ class Task:
         if self.targets not in TARGET_KINDS:
             raise NjfError(f"task {self.name}: targets={self.targets!r} must be one of "
                            f"{', '.join(TARGET_KINDS)} (image points or world points)")
-        # likewise a live_check_px given to control(...) as an override
+        # likewise a whole-number setting or live_check_px given to control(...) or replace(...)
+        for key, zero in (("advance_after", "never move on unreached"), ("final_patience", "stop on final_px only")):
+            value = getattr(self, key)
+            # bool is an int in Python, but `true` here is a mistake, not one command
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise NjfError(f"task {self.name}: {key}={value!r} must be a whole "
+                               f"number of commands, 0 ({zero}) or more")
         check = self.live_check_px
         if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
             raise NjfError(f"task {self.name}: live_check_px={check!r} must be a distance in model "
@@ -125,12 +131,6 @@ class Task:
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
                 "advance_after", "final_patience", "live_check_px", "points", "track_scale", "description"}
-        for key, zero in (("advance_after", "never move on unreached"), ("final_patience", "stop on final_px only")):
-            value = data.get(key, 0)
-            # bool is an int in Python, but `true` here is a mistake, not one command
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise NjfError(f"task {data.get('name')}: {key}={value!r} must be a whole "
-                               f"number of commands, 0 ({zero}) or more")
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 

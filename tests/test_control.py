@@ -585,6 +585,10 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
         Task.from_json(json.loads(write_task(tmp_path, advance_after=-1).read_text()))
     with pytest.raises(NjfError, match="advance_after=True must be a whole number"):
         Task.from_json(json.loads(write_task(tmp_path, advance_after=True).read_text()))
+    # a task changed in code is checked as a task file is
+    good = Task.from_json(json.loads(write_task(tmp_path).read_text()))
+    with pytest.raises(NjfError, match="final_patience=2.5 must be a whole number"):
+        replace(good, final_patience=2.5)
     for bad in (-1, True, "1"):
         with pytest.raises(NjfError, match=f"live_check_px={bad!r} must be a distance"):
             Task.from_json(json.loads(write_task(tmp_path, live_check_px=bad).read_text()))
