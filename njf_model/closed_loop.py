@@ -189,9 +189,12 @@ class SimWorld:
     """The sim robot and one rig camera, as the dataset's rig placed it."""
 
     def __init__(self, robot: str, camera: str, count: int, width: int, height: int,
-                 scenario: str = "clean", seed: int = 0, *, robot_options=(), objects=()):
+                 scenario: str = "clean", seed: int = 0, *, robot_options=(), objects=(),
+                 film_size: tuple[int, int] | None = None):
         """`robot_options` and `objects` (see njf_data/sim/options.py) change the robot and the scene
-        but not the rig: its cameras come from the bare robot, as in the capture."""
+        but not the rig: its cameras come from the bare robot, as in the capture. `film_size` (W, H):
+        the control camera films its frames at this resolution instead of the capture's (the same
+        camera with more pixels, as a control camera may have), up to what the sim renders."""
         if scenario not in SCENARIOS:
             raise NjfError(f"unknown scenario {scenario!r}; choose from {', '.join(SCENARIOS)}")
         scene = load_scene(robot, options=robot_options, objects=objects)
@@ -209,6 +212,10 @@ class SimWorld:
             _retexture_table(scene.model)
         self.scene, self.scenario = scene, scenario
         self.camera = make_rig(scene, count, width, height)[ids.index(camera)]
+        if film_size is not None and (film_size[0] > MAX_RENDER_SIZE[0] or film_size[1] > MAX_RENDER_SIZE[1]):
+            raise NjfError(f"the sim films at most {MAX_RENDER_SIZE[0]}x{MAX_RENDER_SIZE[1]}, not "
+                           f"{film_size[0]}x{film_size[1]}: choose a smaller tracking scale")
+        self.film_camera = self.camera if film_size is None else self.camera.scaled(*film_size)
         self.markers = Markers.for_scene(scene)
         self.robot = SimRobot(scene, seed=seed)
         self.renderer = SimRenderer(scene)
@@ -219,12 +226,13 @@ class SimWorld:
 
     @classmethod
     def for_task(cls, task: Task, robot: str, camera: str, count: int, width: int, height: int,
-                 scenario: str = "clean", seed: int = 0, *, reference: bool = False) -> SimWorld:
+                 scenario: str = "clean", seed: int = 0, *, reference: bool = False,
+                 film_size: tuple[int, int] | None = None) -> SimWorld:
         """The world of a task's loop, or (`reference=True`) of its reference video: the same
         objects, the task's robot options for each (a payload only in the loop, by default)."""
         options = task.reference_robot_options if reference else task.robot_options
         return cls(robot, camera, count, width, height, scenario, seed, robot_options=options,
-                   objects=task.objects)
+                   objects=task.objects, film_size=film_size)
 
     def send(self, u: np.ndarray) -> None:
         """Command the normalised u (n,) and let the robot move for SETTLE_S (or until it settles)."""
@@ -232,7 +240,7 @@ class SimWorld:
         self.robot.settle(max_time=SETTLE_S)
 
     def frame(self) -> np.ndarray:
-        return self.renderer.render(self.robot.data, self.camera, depth=False).rgb
+        return self.renderer.render(self.robot.data, self.film_camera, depth=False).rgb
 
     def close(self) -> None:
         self.renderer.close()

@@ -116,9 +116,13 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "scenarios": {}}
     pictures = {}
     rig = (manifest.robot.name, camera, len(manifest.cameras), capture.width, capture.height)
+    # Tracking finer than the capture's resolution would only upsample its frames: the sim's control
+    # camera then films at the tracking resolution, as a control camera with more pixels would.
+    film = views.track_size if views.track_size[0] > capture.width else None
+    document["film_resolution"] = list(film or (capture.width, capture.height))
     # The reference is filmed once, in a clean scene with the nominal robot (the task's
     # reference_robot_options); each loop runs with its scenario and the task's robot options.
-    filmed = SimWorld.for_task(task, *rig, "clean", seed, reference=True)
+    filmed = SimWorld.for_task(task, *rig, "clean", seed, reference=True, film_size=film)
     try:
         K, pose = model_camera(filmed, model, dataset_root)  # the rig does not depend on options or scenario
         if tracking == "oracle":
@@ -130,7 +134,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     finally:
         filmed.close()
     for scenario in scenarios:
-        world = SimWorld.for_task(task, *rig, scenario, seed)
+        world = SimWorld.for_task(task, *rig, scenario, seed, film_size=film)
         try:
             runs, results = {}, {}
             for name in controllers:

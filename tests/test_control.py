@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -689,6 +690,22 @@ def test_the_texture_scenario_changes_the_table_and_not_the_robot() -> None:
     robot = frames["clean"].segmentation >= 0
     assert robot.any() and (difference[robot] <= 2).mean() > 0.95  # the robot is drawn as before
     assert (difference[~robot] > 12).mean() > 0.3  # much of what is not the robot (the table) changed
+
+
+def test_the_control_camera_films_at_a_finer_tracking_resolution_than_the_capture() -> None:
+    from njf_data.errors import NjfError
+    from njf_model.closed_loop import SimWorld
+
+    world = SimWorld("finger", "cam02", 3, 128, 96, film_size=(256, 192))
+    fine = world.frame()
+    coarse = world.renderer.render(world.robot.data, world.camera, depth=False).rgb
+    world.close()
+    assert fine.shape == (192, 256, 3) and coarse.shape == (96, 128, 3)
+    # the same camera with more pixels: its frame averaged down is the capture's frame, nearly
+    halved = cv2.resize(fine, (128, 96), interpolation=cv2.INTER_AREA).astype(float)
+    assert np.median(np.abs(halved - coarse)) <= 3
+    with pytest.raises(NjfError, match="films at most"):
+        SimWorld("finger", "cam02", 3, 128, 96, film_size=(4000, 3000))
 
 
 def test_the_truth_is_read_at_a_resolution_the_sim_can_render() -> None:
