@@ -13,7 +13,8 @@ by tracking it from the current reference frame into the live frame (pyramidal L
 points, checked by tracking back: a point that does not return within ``fb_px`` is not visible; then,
 where the run's field has rendered the robot's mask in the reference frame, refined on the window's
 robot pixels only, :mod:`njf_data.motion.masked_lk`; with the task's ``live_check_px``, a match the
-live video contradicts is not seen on that frame, :func:`wrong_matches`), so the desired motion never
+live video contradicts is not seen on that frame, or with ``live_check_action`` "follow" is taken
+where the live video took the point, :func:`wrong_matches`), so the desired motion never
 accumulates chaining drift. The loop first brings the robot to the reference's first
 frame, then advances one reference step whenever the RMS desired motion is under the task's
 ``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``; with
@@ -66,6 +67,7 @@ RETRY_BELOW = 0.1  # under this share of the points found from reference frame k
 
 # --- tasks -----------------------------------------------------------------------------------
 
+LIVE_CHECK_ACTIONS = ("drop", "follow")  # Task.live_check_action
 TARGET_KINDS = ("2d", "3d")  # image points, or the reference points lifted to the world
 
 
@@ -98,6 +100,10 @@ class Task:
     # on its robot pixels, is not seen on this frame (:func:`wrong_matches`). The tracker can match a
     # hand turned another way onto its template; the live video shows where the hand went.
     live_check_px: float = 0.0
+    # What a match the live check contradicts becomes: "drop", not seen on this frame; "follow", the
+    # point where the live video took it from the previous frame. Dropping removes the only pull on a
+    # hand whose every match is wrong; following keeps it (docs/control-history.md, fifty-sixth session).
+    live_check_action: str = "drop"
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -122,6 +128,9 @@ class Task:
         if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
             raise NjfError(f"task {self.name}: live_check_px={check!r} must be a distance in model "
                            "pixels, 0 (no check) or more")
+        if self.live_check_action not in LIVE_CHECK_ACTIONS:
+            raise NjfError(f"task {self.name}: live_check_action={self.live_check_action!r} must be one of "
+                           f"{', '.join(LIVE_CHECK_ACTIONS)}")
 
     @classmethod
     def from_json(cls, data: dict) -> Task:
@@ -130,7 +139,8 @@ class Task:
             middles = (commands[:-1] + commands[1:]) / 2
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
-                "advance_after", "final_patience", "live_check_px", "points", "track_scale", "description"}
+                "advance_after", "final_patience", "live_check_px", "live_check_action", "points", "track_scale",
+                "description"}
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -634,27 +644,31 @@ LIVE_CHECK_RESIDUAL = 25.0
 
 
 def wrong_matches(reference: Reference, k: int, live_gray: np.ndarray, views: Views, points: np.ndarray,
-                  visible: np.ndarray, previous: tuple, max_px: float, levels: int | None = None) -> np.ndarray:
-    """(N,) bool: the reference matches (``points`` model px, ``visible``) that the live video
-    contradicts. Each point the loop held on the previous frame (``previous``: its tracking-resolution
-    gray frame, positions model px, held) is followed into this one by pyramidal Lucas-Kanade, checked
-    by tracking back within a model pixel; a match more than ``max_px`` model px from where it was
-    followed to, whose weighted template residual is over LIVE_CHECK_RESIDUAL, is wrong. Points not
-    held on the previous frame cannot be followed and are not judged. Needs the reference's masks
-    (the residual counts robot pixels); without them nothing is judged wrong."""
+                  visible: np.ndarray, previous: tuple, max_px: float,
+                  levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(wrong (N,) bool, followed (N, 2) model px): the reference matches (``points`` model px,
+    ``visible``) that the live video contradicts, and where it took those points. Each point the loop
+    held on the previous frame (``previous``: its tracking-resolution gray frame, positions model px,
+    held) is followed into this one by pyramidal Lucas-Kanade, checked by tracking back within a model
+    pixel; a match more than ``max_px`` model px from where it was followed to, whose weighted template
+    residual is over LIVE_CHECK_RESIDUAL, is wrong. ``followed`` holds the points' own positions
+    except where a match is wrong. Points not held on the previous frame cannot be followed and are not
+    judged. Needs the reference's masks (the residual counts robot pixels); without them nothing is
+    judged wrong."""
     previous_gray, previous_points, held = previous
-    wrong = np.zeros(len(points), bool)
+    wrong, followed = np.zeros(len(points), bool), np.array(points, dtype=np.float64)
     rows = np.flatnonzero(visible & held)
     if rows.size == 0 or reference.masks is None:
-        return wrong
-    ahead, followed = _there_and_back(previous_gray, live_gray, views.to_track(previous_points[rows]), views.scale)
+        return wrong, followed
+    ahead, found = _there_and_back(previous_gray, live_gray, views.to_track(previous_points[rows]), views.scale)
     predicted = views.to_model(ahead)
-    far = rows[followed & (np.linalg.norm(points[rows] - predicted, axis=1) > max_px)]
-    if far.size:
+    far = found & (np.linalg.norm(points[rows] - predicted, axis=1) > max_px)
+    if far.any():
         templates = _templates(reference, k, views, MASK_PYRAMID_LEVELS if levels is None else levels)[0]
-        poor = residuals(templates, live_gray, views.to_track(points[far]), far) > LIVE_CHECK_RESIDUAL
-        wrong[far[poor]] = True
-    return wrong
+        poor = residuals(templates, live_gray, views.to_track(points[rows[far]]), rows[far]) > LIVE_CHECK_RESIDUAL
+        wrong[rows[far][poor]] = True
+        followed[rows[far][poor]] = predicted[far][poor]
+    return wrong, followed
 
 
 # --- the loop --------------------------------------------------------------------------------
@@ -675,6 +689,7 @@ class LoopResult:
     snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
     corrected_steps: int = 0  # NJF steps whose solve used the online-corrected Jacobians
     skipped_reference_steps: int = 0  # moved on from after the task's advance_after commands, not reached
+    contradicted_matches: int = 0  # point matches the task's live check found wrong, over all frames
 
 
 # The NJF loop encodes each frame on a second thread while it tracks the points in it: the two need
@@ -767,8 +782,13 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             prior = (points, visible) if CARRY_PRIOR else None
             if task.live_check_px and tracking != "oracle":
                 if last_frame is not None:
-                    visible = visible & ~wrong_matches(reference, k, live_gray, views, points, visible, last_frame,
-                                                       task.live_check_px, refine_levels)
+                    wrong, followed = wrong_matches(reference, k, live_gray, views, points, visible, last_frame,
+                                                    task.live_check_px, refine_levels)
+                    result.contradicted_matches += int(wrong.sum())
+                    if task.live_check_action == "follow":
+                        points = np.where(wrong[:, None], followed, points)
+                    else:
+                        visible = visible & ~wrong
                 last_frame = (live_gray, points, visible)
             # the points that could be seen: those the field shows on the robot in this reference frame
             on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None

@@ -454,7 +454,7 @@ def test_a_wrong_prior_does_not_move_a_point_the_tracker_found() -> None:
         np.testing.assert_allclose(with_prior, found, atol=1e-3)
 
 
-def test_the_live_check_drops_a_poor_match_where_the_live_video_disagrees() -> None:
+def test_the_live_check_finds_a_poor_match_where_the_live_video_disagrees_and_where_it_took_the_point() -> None:
     from njf_model.closed_loop import Views, wrong_matches
     from tests.test_masked_lk import bar_scene
 
@@ -470,17 +470,20 @@ def test_the_live_check_drops_a_poor_match_where_the_live_video_disagrees() -> N
     held = (previous, views.to_model(points + before), np.ones(len(points), bool))
     seen = np.ones(len(points), bool)
     right = views.to_model(points + after)
-    assert not wrong_matches(reference, 0, live, views, right, seen, held, 1.0).any()
+    wrong, followed = wrong_matches(reference, 0, live, views, right, seen, held, 1.0)
+    assert not wrong.any() and np.array_equal(followed, right)  # a right match keeps its position
     # matches 12 tracking pixels (3 model px) to the left: half on the table, far from where the
-    # live video took the points
+    # live video took the points, which is where the bar took them
     off = right - [3.0, 0.0]
-    assert wrong_matches(reference, 0, live, views, off, seen, held, 1.0).all()
-    # within the allowed distance, unseen on this frame, or not held on the last: not judged
-    assert not wrong_matches(reference, 0, live, views, off, seen, held, 4.0).any()
-    assert not wrong_matches(reference, 0, live, views, off, ~seen, held, 1.0).any()
-    assert not wrong_matches(reference, 0, live, views, off, seen, held[:2] + (~seen,), 1.0).any()
+    wrong, followed = wrong_matches(reference, 0, live, views, off, seen, held, 1.0)
+    assert wrong.all()
+    np.testing.assert_allclose(followed, right, atol=0.1)
+    # within the allowed distance, unseen on this frame, or not held on the last: not judged, not moved
+    for args in ((off, seen, held, 4.0), (off, ~seen, held, 1.0), (off, seen, held[:2] + (~seen,), 1.0)):
+        wrong, followed = wrong_matches(reference, 0, live, views, *args)
+        assert not wrong.any() and np.array_equal(followed, off)
     # without the reference's masks there is no residual on robot pixels to judge by
-    assert not wrong_matches(replace(reference, masks=None), 0, live, views, off, seen, held, 1.0).any()
+    assert not wrong_matches(replace(reference, masks=None), 0, live, views, off, seen, held, 1.0)[0].any()
 
 
 # --- the closed loop with a tiny trained finger run ---------------------------------------------
@@ -561,6 +564,21 @@ def test_the_tasks_live_check_runs_in_the_loop_and_is_reported(finger_run, tmp_p
         assert document["live_check_px"] == check and document["scenarios"]["clean"]["steps"] >= 1
         # judged while on, never while off
         assert (len(calls) > 0) == (check > 0)
+    # Every match judged wrong, and the live video taking every point 5 px right of its match: followed,
+    # the loop reads those positions (the first frame has no previous one, so is never judged); dropped,
+    # it sees no point after the first frame.
+    def everything_wrong(reference, k, live_gray, views, points, visible, previous, max_px, levels=None):
+        return visible & previous[2], points + [5.0, 0.0]
+    monkeypatch.setattr(closed_loop, "wrong_matches", everything_wrong)
+    reads = {}
+    for action in ("follow", "drop"):
+        document, _ = control(run, task, dataset=dataset, controllers=("njf",), live_check_px=0.5,
+                              live_check_action=action)
+        clean = document["scenarios"]["clean"]
+        assert document["live_check_action"] == action and clean["contradicted_matches"] > 0
+        reads[action] = [t["rms_px"] for t in clean["distance_to_goal"]]
+    assert len(reads["follow"]) > 1 and all(rms > 4.0 for rms in reads["follow"][1:])
+    assert reads["drop"][1] is None or np.isinf(reads["drop"][1])
 
 
 def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, tmp_path: Path) -> None:
@@ -593,6 +611,8 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
     for bad in (-1, True, "1"):
         with pytest.raises(NjfError, match=f"live_check_px={bad!r} must be a distance"):
             Task.from_json(json.loads(write_task(tmp_path, live_check_px=bad).read_text()))
+    with pytest.raises(NjfError, match="live_check_action='keep' must be one of drop, follow"):
+        Task.from_json(json.loads(write_task(tmp_path, live_check_action="keep").read_text()))
     with pytest.raises(NjfError, match="targets='world' must be one of 2d, 3d"):
         Task.from_json(json.loads(write_task(tmp_path, targets="world").read_text()))
 
