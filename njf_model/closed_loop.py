@@ -664,10 +664,11 @@ def wrong_matches(reference: Reference, k: int, live_gray: np.ndarray, views: Vi
     predicted = views.to_model(ahead)
     far = found & (np.linalg.norm(points[rows] - predicted, axis=1) > max_px)
     if far.any():
+        judged = rows[far]
         templates = _templates(reference, k, views, MASK_PYRAMID_LEVELS if levels is None else levels)[0]
-        poor = residuals(templates, live_gray, views.to_track(points[rows[far]]), rows[far]) > LIVE_CHECK_RESIDUAL
-        wrong[rows[far][poor]] = True
-        followed[rows[far][poor]] = predicted[far][poor]
+        poor = residuals(templates, live_gray, views.to_track(points[judged]), judged) > LIVE_CHECK_RESIDUAL
+        wrong[judged[poor]] = True
+        followed[judged[poor]] = predicted[far][poor]
     return wrong, followed
 
 
