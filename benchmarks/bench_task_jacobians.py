@@ -38,7 +38,8 @@ from machine import machine  # noqa: E402
 from njf_data.dataset import Dataset  # noqa: E402
 from njf_data.errors import NjfError  # noqa: E402
 from njf_data.sim import SimRobot  # noqa: E402
-from njf_model.closed_loop import SimWorld, Views, load_task, make_reference, model_camera, oracle_reference  # noqa: E402
+from njf_model.closed_loop import (SimWorld, Views, film_size, load_task, make_reference, model_camera,  # noqa: E402
+                                   oracle_reference)
 from njf_model.config import convert_setting  # noqa: E402
 from njf_model.control import projection_jacobians, surface_jacobians  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
@@ -100,7 +101,8 @@ def main() -> None:
     size = tuple(model.resolution)
     views = Views.at_scale(size, args.track_scale, model.input_resolution)
     world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
-                              capture.height, "clean", 0, reference=True)
+                              capture.height, "clean", 0, reference=True,
+                              film_size=film_size(views.track_size, (capture.width, capture.height)))
     reference = oracle_reference(make_reference(world, task, views, truth=True), world, views)
     K, pose = model_camera(world, model, dataset)
     K_t, pose_t = torch.as_tensor(K, dtype=torch.float32), torch.as_tensor(pose, dtype=torch.float32)

@@ -59,14 +59,15 @@ def main() -> None:
     scale = task.track_scale or DEFAULT_TRACK_SCALE
     views = closed_loop.Views.at_scale(size, scale, model.input_resolution)
     rig = (manifest.robot.name, task.camera, len(manifest.cameras), capture.width, capture.height)
-    filmed = closed_loop.SimWorld.for_task(task, *rig, "clean", args.seed, reference=True)
+    film = closed_loop.film_size(views.track_size, (capture.width, capture.height))  # as njf eval-control films
+    filmed = closed_loop.SimWorld.for_task(task, *rig, "clean", args.seed, reference=True, film_size=film)
     try:
         K, pose = closed_loop.model_camera(filmed, model, root)
         reference = closed_loop.tracked_reference(filmed, task, views, model, K, pose, seed=args.seed)
     finally:
         filmed.close()
 
-    world = closed_loop.SimWorld.for_task(task, *rig, "clean", args.seed)
+    world = closed_loop.SimWorld.for_task(task, *rig, "clean", args.seed, film_size=film)
     steps, tracker = [], closed_loop.locate
 
     def scored_locate(ref, k, live_gray, views_, **options):

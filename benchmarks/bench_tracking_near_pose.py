@@ -42,7 +42,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine  # noqa: E402
 
 from njf_data.dataset import Dataset  # noqa: E402
-from njf_model.closed_loop import SimWorld, Views, keep_robot_points, load_task, locate, make_reference, model_camera  # noqa: E402
+from njf_model.closed_loop import (SimWorld, Views, film_size, keep_robot_points, load_task, locate,  # noqa: E402
+                                   make_reference, model_camera)
 from njf_model.control_eval import DEFAULT_TRACK_SCALE  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -113,7 +114,8 @@ def main() -> None:
     scale = task.track_scale or DEFAULT_TRACK_SCALE
     views = Views.at_scale(size, scale, model.input_resolution if model else size)
     world = SimWorld.for_task(task, manifest.robot.name, task.camera, len(manifest.cameras), capture.width,
-                              capture.height, "clean", args.seed, reference=True)
+                              capture.height, "clean", args.seed, reference=True,
+                              film_size=film_size(views.track_size, (capture.width, capture.height)))
     rng = np.random.default_rng(args.seed)
     try:
         steps = reference_steps(args.steps, len(task.commands))

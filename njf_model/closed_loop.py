@@ -224,7 +224,7 @@ class SimWorld:
         self.camera = make_rig(scene, count, width, height)[ids.index(camera)]
         if film_size is not None and (film_size[0] > MAX_RENDER_SIZE[0] or film_size[1] > MAX_RENDER_SIZE[1]):
             raise NjfError(f"the sim films at most {MAX_RENDER_SIZE[0]}x{MAX_RENDER_SIZE[1]}, not "
-                           f"{film_size[0]}x{film_size[1]}: choose a smaller tracking scale")
+                           f"{film_size[0]}x{film_size[1]}: ask for a smaller film size")
         self.film_camera = self.camera if film_size is None else self.camera.scaled(*film_size)
         self.markers = Markers.for_scene(scene)
         self.robot = SimRobot(scene, seed=seed)
@@ -254,6 +254,17 @@ class SimWorld:
 
     def close(self) -> None:
         self.renderer.close()
+
+
+def film_size(track_size: tuple[int, int], capture_size: tuple[int, int]) -> tuple[int, int] | None:
+    """What the sim's control camera films at for a loop tracking at ``track_size`` (W, H) in a rig
+    captured at ``capture_size``: None (the capture's resolution) unless tracking is finer in both
+    directions, then the tracking resolution, or the largest size of its shape that the sim renders
+    (frames are scaled up from there). Tracking finer than the frames would only upsample them."""
+    if track_size[0] <= capture_size[0] or track_size[1] <= capture_size[1]:
+        return None
+    fit = min(1.0, MAX_RENDER_SIZE[0] / track_size[0], MAX_RENDER_SIZE[1] / track_size[1])
+    return int(track_size[0] * fit), int(track_size[1] * fit)
 
 
 # --- the reference ---------------------------------------------------------------------------

@@ -24,9 +24,9 @@ import torch
 from njf_data.dataset import Dataset
 from njf_data.errors import NjfError
 from njf_data.jsonio import validate
-from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, OracleError, SimWorld, Views, lift_reference,
-                                   load_task, make_reference, model_camera, oracle_reference, run_loop,
-                                   tracked_reference)
+from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, OracleError, SimWorld, Views, film_size,
+                                   lift_reference, load_task, make_reference, model_camera, oracle_reference,
+                                   run_loop, tracked_reference)
 from njf_model.control import ControlParams
 from njf_model.inference import TrainedModel
 
@@ -120,9 +120,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "scenarios": {}}
     pictures = {}
     rig = (manifest.robot.name, camera, len(manifest.cameras), capture.width, capture.height)
-    # Tracking finer than the capture's resolution would only upsample its frames: the sim's control
-    # camera then films at the tracking resolution, as a control camera with more pixels would.
-    film = views.track_size if views.track_size[0] > capture.width else None
+    # tracking finer than the capture: the sim's control camera films with more pixels, as a real one may
+    film = film_size(views.track_size, (capture.width, capture.height))
     document["film_resolution"] = list(film or (capture.width, capture.height))
     # The reference is filmed once, in a clean scene with the nominal robot (the task's
     # reference_robot_options); each loop runs with its scenario and the task's robot options.

@@ -688,14 +688,20 @@ def test_a_loop_without_the_njf_controller_is_one_clear_error(finger_run, tmp_pa
 
 
 def test_a_track_scale_given_by_the_caller_overrides_the_tasks(finger_run, tmp_path: Path) -> None:
+    from njf_data.dataset import Dataset
     from njf_model.control_eval import control
 
     dataset, run = finger_run
     task = str(write_task(tmp_path, max_steps=1))  # the task tracks at 4x
+    capture = Dataset.open(dataset).manifest.cameras[0]
     for given, expected in ((None, 4), (2.0, 2)):
         document, _ = control(run, task, dataset=dataset, controllers=("njf",), track_scale=given)
         width, height = document["resolution"]
-        assert document["track_resolution"] == [expected * width, expected * height]
+        track = [expected * width, expected * height]
+        assert document["track_resolution"] == track
+        # filmed at the tracking resolution where that is finer than the capture's, else at the capture's
+        finer = track[0] > capture.width and track[1] > capture.height
+        assert document["film_resolution"] == (track if finer else [capture.width, capture.height])
 
 
 def test_the_texture_scenario_changes_the_table_and_not_the_robot() -> None:
@@ -718,14 +724,29 @@ def test_the_control_camera_films_at_a_finer_tracking_resolution_than_the_captur
 
     world = SimWorld("finger", "cam02", 3, 128, 96, film_size=(256, 192))
     fine = world.frame()
-    coarse = world.renderer.render(world.robot.data, world.camera, depth=False).rgb
+    coarse = world.renderer.render(world.robot.data, world.camera, depth=False, segmentation=True)
+    robot_fine = world.renderer.render(world.robot.data, world.film_camera, depth=False,
+                                       segmentation=True).segmentation >= 0
     world.close()
-    assert fine.shape == (192, 256, 3) and coarse.shape == (96, 128, 3)
-    # the same camera with more pixels: its frame averaged down is the capture's frame, nearly
-    halved = cv2.resize(fine, (128, 96), interpolation=cv2.INTER_AREA).astype(float)
-    assert np.median(np.abs(halved - coarse)) <= 3
+    assert fine.shape == (192, 256, 3) and coarse.rgb.shape == (96, 128, 3)
+    # the same camera with more pixels: the robot where the capture's frame has it, and its colours
+    robot = coarse.segmentation >= 0
+    halved = cv2.resize(robot_fine.astype(np.float32), (128, 96), interpolation=cv2.INTER_AREA) > 0.5
+    assert robot.sum() > 20 and (halved & robot).sum() / (halved | robot).sum() > 0.9
+    colours = cv2.resize(fine, (128, 96), interpolation=cv2.INTER_AREA).astype(float)
+    assert np.abs(colours - coarse.rgb)[robot].mean() < 12
     with pytest.raises(NjfError, match="films at most"):
         SimWorld("finger", "cam02", 3, 128, 96, film_size=(4000, 3000))
+
+
+def test_the_film_is_the_tracking_resolution_where_finer_than_the_capture_within_what_the_sim_renders() -> None:
+    from njf_data.sim.scene import MAX_RENDER_SIZE
+    from njf_model.closed_loop import film_size
+
+    assert film_size((640, 480), (640, 480)) is None and film_size((320, 240), (640, 480)) is None
+    assert film_size((1280, 960), (640, 480)) == (1280, 960)
+    width, height = film_size((2560, 1920), (640, 480))  # beyond the sim: its largest of that shape
+    assert width <= MAX_RENDER_SIZE[0] and height <= MAX_RENDER_SIZE[1] and abs(width / height - 4 / 3) < 0.01
 
 
 def test_the_truth_is_read_at_a_resolution_the_sim_can_render() -> None:
