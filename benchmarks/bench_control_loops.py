@@ -79,7 +79,7 @@ def main() -> None:
               "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "live_check_px": document["live_check_px"],
               "live_check_action": document["live_check_action"],
-              "track_resolution": document["track_resolution"],
+              "track_resolution": document["track_resolution"], "film_resolution": document["film_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
     if "broyden" in controllers:

@@ -69,7 +69,8 @@ def summary(seed: int, result: dict) -> dict:
             "final_rms_px": result.get("final_rms_px"), "final_true_rms_px": result.get("final_true_rms_px"),
             "final_tracking_error_px": result.get("final_tracking_error_px"),
             # per hinge, degrees: a loop ending off with one joint far out (the hand turned) reads apart from a spread one
-            "final_joint_errors_deg": result.get("final_joint_errors_deg")}
+            "final_joint_errors_deg": result.get("final_joint_errors_deg"),
+            "contradicted_matches": result.get("contradicted_matches")}
 
 
 def controller_results(entry: dict, controllers: tuple[str, ...]):

@@ -97,8 +97,9 @@ class Task:
     final_patience: int = 0
     # Check each reference match against where the live video takes the point (0: off): a match more
     # than this many model px from where the point, followed from the previous frame, is now, and poor
-    # on its robot pixels, is not seen on this frame (:func:`wrong_matches`). The tracker can match a
-    # hand turned another way onto its template; the live video shows where the hand went.
+    # on its robot pixels, is contradicted (:func:`wrong_matches`; what becomes of it: live_check_action).
+    # The tracker can match a hand turned another way onto its template; the live video shows where
+    # the hand went.
     live_check_px: float = 0.0
     # What a match the live check contradicts becomes: "drop", not seen on this frame; "follow", the
     # point where the live video took it from the previous frame. Dropping removes the only pull on a
@@ -701,7 +702,9 @@ class LoopResult:
     snapshots: list = field(default_factory=list)  # (step, gray, live points, targets)
     corrected_steps: int = 0  # NJF steps whose solve used the online-corrected Jacobians
     skipped_reference_steps: int = 0  # moved on from after the task's advance_after commands, not reached
-    contradicted_matches: int = 0  # point matches the task's live check found wrong, over all frames
+    # point matches the task's live check found wrong, summed over the tracking passes (a frame tracked
+    # again after an advance, with no command sent, counts again)
+    contradicted_matches: int = 0
 
 
 # The NJF loop encodes each frame on a second thread while it tracks the points in it: the two need
@@ -791,17 +794,17 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
             live_gray = views.track_gray(rgb)
             points, visible = (truth if tracking == "oracle"
                                else locate(reference, k, live_gray, views, prior=prior, levels=refine_levels))
-            prior = (points, visible) if CARRY_PRIOR else None
             if task.live_check_px and tracking != "oracle":
                 if last_frame is not None:
                     wrong, followed = wrong_matches(reference, k, live_gray, views, points, visible, last_frame,
                                                     task.live_check_px, refine_levels)
                     result.contradicted_matches += int(wrong.sum())
                     if task.live_check_action == "follow":
-                        points = np.where(wrong[:, None], followed, points)
+                        points = followed  # the points' own positions but where a match was wrong
                     else:
                         visible = visible & ~wrong
                 last_frame = (live_gray, points, visible)
+            prior = (points, visible) if CARRY_PRIOR else None  # after the check: what the loop holds
             # the points that could be seen: those the field shows on the robot in this reference frame
             on_robot = reference.on_robot[:, k] if tracking != "oracle" and reference.on_robot is not None else None
             if on_robot is not None:

@@ -564,21 +564,26 @@ def test_the_tasks_live_check_runs_in_the_loop_and_is_reported(finger_run, tmp_p
         assert document["live_check_px"] == check and document["scenarios"]["clean"]["steps"] >= 1
         # judged while on, never while off
         assert (len(calls) > 0) == (check > 0)
-    # Every match judged wrong, and the live video taking every point 5 px right of its match: followed,
-    # the loop reads those positions (the first frame has no previous one, so is never judged); dropped,
-    # it sees no point after the first frame.
+    # Every match held on the previous frame judged wrong, and the live video taking each point 5 px
+    # right of its match. Followed, the loop holds those positions: from the second pass on (the first
+    # has no previous frame to judge by) the tracker is at least about 5 px from the sim's truth (more as
+    # the loop, misled, drives the finger off). Dropped, the second pass sees no point; then none is held, none judged, and the
+    # third sees them all again.
     def everything_wrong(reference, k, live_gray, views, points, visible, previous, max_px, levels=None):
         return visible & previous[2], points + [5.0, 0.0]
     monkeypatch.setattr(closed_loop, "wrong_matches", everything_wrong)
-    reads = {}
+    traces = {}
     for action in ("follow", "drop"):
         document, _ = control(run, task, dataset=dataset, controllers=("njf",), live_check_px=0.5,
                               live_check_action=action)
         clean = document["scenarios"]["clean"]
         assert document["live_check_action"] == action and clean["contradicted_matches"] > 0
-        reads[action] = [t["rms_px"] for t in clean["distance_to_goal"]]
-    assert len(reads["follow"]) > 1 and all(rms > 4.0 for rms in reads["follow"][1:])
-    assert reads["drop"][1] is None or np.isinf(reads["drop"][1])
+        traces[action] = clean["distance_to_goal"]
+    follow = traces["follow"]
+    assert follow[0]["tracking_error_px"] < 2.0 and len(follow) > 2
+    assert all(t["tracking_error_px"] > 3.5 for t in follow[1:])
+    unseen = lambda t: t["rms_px"] is None or np.isinf(t["rms_px"])  # noqa: E731
+    assert [unseen(t) for t in traces["drop"][:3]] == [False, True, False]
 
 
 def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, tmp_path: Path) -> None:
