@@ -20,8 +20,9 @@ frame, then advances one reference step whenever the RMS desired motion is under
 ``advance_px`` (``final_px`` for the last step, where it stops), or stops at ``max_steps``; with
 ``final_patience`` it also stops once the last step's RMS has stopped falling.
 
-Images: the sim renders the rig camera at the capture resolution; the model sees it resized to the
-run's resolution (K scaled exactly); tracking runs at ``track_scale`` times that resolution and
+Images: the sim renders the rig camera at the capture resolution, or at the tracking resolution
+where that is finer (:func:`film_size`); the model sees it resized to the run's resolution (K scaled
+exactly); tracking runs at ``track_scale`` times that resolution and
 every position, threshold and Jacobian is in pixels of the run's resolution. Markers and joint
 positions are read from the sim for evaluation only; the controllers never see them.
 """
