@@ -3,7 +3,7 @@ on the same tracked points: final marker error per loop and the means.
 
     python benchmarks/bench_control_loops.py RUN --task square [--seeds 0,1,2]
         [--scenario clean] [--track-scale S] [--max-advance N] [--live-check-px D] [--live-check-action drop|follow]
-        [--targets 2d|3d] [--set NAME=VALUE]
+        [--final-alignment points|image] [--targets 2d|3d] [--set NAME=VALUE]
         [--no-baseline] [--tracking lk|lk-plain] [--refine-levels N] [--serial-encode]
 
 One `njf eval-control`-style loop per seed and controller (Lucas-Kanade from the reference frame,
@@ -14,7 +14,8 @@ lk-plain`` without the refinement; ``--refine-levels`` sets over how many scales
 run's), ``--max-advance`` the task's ``max_advance`` (the most reference steps advanced on one
 frame), ``--live-check-px`` the task's ``live_check_px`` (reference matches the live video contradicts
 by more than that are not seen; 0: off), ``--live-check-action`` what such a match becomes (``follow``: where
-the live video took the point), ``--targets`` the task's targets (image points or the reference points lifted to the world),
+the live video took the point), ``--final-alignment`` what the last reference step servos on (``image``: the
+live frame's difference from the last reference frame), ``--targets`` the task's targets (image points or the reference points lifted to the world),
 ``--set NAME=VALUE`` changes a ControlParams field as in benchmarks/bench_tracker_tolerance.py. The
 loops' spread is large (10-20 mm on poppy), so compare means over the same seeds. Prints one JSON
 object naming the machine; evaluation only.
@@ -32,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import (LIVE_CHECK_ACTIONS, MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, SCENARIOS,  # noqa: E402
-                                   TARGET_KINDS)
+from njf_model.closed_loop import (FINAL_ALIGNMENTS, LIVE_CHECK_ACTIONS, MASK_PYRAMID_LEVELS,  # noqa: E402
+                                   OVERLAP_ENCODE, SCENARIOS, TARGET_KINDS)
 from njf_model.control_eval import control  # noqa: E402
 
 
@@ -49,6 +50,8 @@ def main() -> None:
                         help="judge reference matches against the live video beyond this many px [default: the task's]")
     parser.add_argument("--live-check-action", choices=LIVE_CHECK_ACTIONS,
                         help="a contradicted match is dropped or followed [default: the task's]")
+    parser.add_argument("--final-alignment", choices=FINAL_ALIGNMENTS,
+                        help="the last reference step servoed on the points or on the image [default: the task's]")
     parser.add_argument("--targets", choices=TARGET_KINDS, help="image or world targets [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
@@ -67,7 +70,8 @@ def main() -> None:
         document, _ = control(args.run, args.task, seed=seed, controllers=controllers, tracking=args.tracking,
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
                               max_advance=args.max_advance, live_check_px=args.live_check_px,
-                              live_check_action=args.live_check_action, targets=args.targets,
+                              live_check_action=args.live_check_action, final_alignment=args.final_alignment,
+                              targets=args.targets,
                               refine_levels=args.refine_levels, overlap_encode=args.overlap_encode)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
@@ -78,7 +82,7 @@ def main() -> None:
               "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
               "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "live_check_px": document["live_check_px"],
-              "live_check_action": document["live_check_action"],
+              "live_check_action": document["live_check_action"], "final_alignment": document["final_alignment"],
               "track_resolution": document["track_resolution"], "film_resolution": document["film_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}

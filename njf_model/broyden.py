@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from njf_model.control import ControlParams, solve
+from njf_model.control import ControlParams, ImageTarget, solve, solve_image
 
 
 @dataclass(frozen=True)
@@ -68,9 +68,12 @@ class BroydenController:
         predicted = self.J[both] @ du
         self.J[both] += self.params.alpha * (motion[both] - predicted)[:, :, None] * du[None, None, :] / norm2
 
-    def step(self, points: np.ndarray, targets: np.ndarray, visible: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def step(self, points: np.ndarray, targets: np.ndarray, visible: np.ndarray, u: np.ndarray,
+             image_target: ImageTarget | None = None, live_gray: np.ndarray | None = None) -> np.ndarray:
         """δu for the current points (N, 2), targets (N, 2) and command u (n,); call :meth:`observe`
-        with the points measured after it was sent."""
+        with the points measured after it was sent. With ``image_target`` the solve is on the image
+        residual of ``live_gray`` through the estimated Jacobian, as the NJF controller's can be
+        (:class:`~njf_model.control.ImageTarget`)."""
         if self.exploring:
             c = self._probing
             self._probing += 1
@@ -80,6 +83,12 @@ class BroydenController:
         else:
             error = np.asarray(targets, np.float64) - points
             used = np.asarray(visible, bool) & (np.abs(self.J).sum(axis=(1, 2)) > 0)
-            du = solve(self.J[used], error[used], u, self.control) if used.any() else np.zeros(self.n)
+            if not used.any():
+                du = np.zeros(self.n)
+            elif image_target is not None:
+                du = solve_image(self.J[used], np.asarray(targets, np.float64)[used], live_gray, image_target, u,
+                                 self.control)
+            else:
+                du = solve(self.J[used], error[used], u, self.control)
         self._last = (points.copy(), np.asarray(visible, bool).copy(), du.copy())
         return du

@@ -52,7 +52,8 @@ from njf_data.shards.resample import resize_rgb, scale_intrinsics  # noqa: E402
 from njf_data.sim import Markers, SimRenderer, SimRobot, load_scene, make_rig  # noqa: E402
 from njf_data.sim.scene import MAX_RENDER_SIZE  # noqa: E402
 from njf_model.broyden import BroydenController, BroydenParams  # noqa: E402
-from njf_model.control import ControlParams, JacobianController, surface_jacobians  # noqa: E402
+from njf_model.control import (ControlParams, ImageTarget, JacobianController, blur_gray,  # noqa: E402
+                               surface_jacobians)
 
 TASKS_DIR = Path(__file__).parent / "tasks"
 SCENARIOS = ("clean", "occluded", "background", "texture")
@@ -70,6 +71,7 @@ RETRY_BELOW = 0.1  # under this share of the points found from reference frame k
 
 LIVE_CHECK_ACTIONS = ("drop", "follow")  # Task.live_check_action
 TARGET_KINDS = ("2d", "3d")  # image points, or the reference points lifted to the world
+FINAL_ALIGNMENTS = ("points", "image")  # Task.final_alignment
 
 
 @dataclass
@@ -106,6 +108,13 @@ class Task:
     # point where the live video took it from the previous frame. Dropping removes the only pull on a
     # hand whose every match is wrong; following keeps it (docs/control-history.md, fifty-sixth session).
     live_check_action: str = "drop"
+    # What the last reference step servos on: "points", the tracked points' distance to their targets;
+    # "image", the live frame's difference from the last reference frame on the robot's pixels around
+    # the points' targets (control.ImageTarget; 2D targets). The tracker reads a point near its target
+    # as part of the way there, and along what one camera barely sees that bias is millimetres; the
+    # image's difference is zero only where the robot is as filmed (docs/control-history.md,
+    # fifty-seventh session). The stop stays the points' final_px.
+    final_alignment: str = "points"
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -130,6 +139,9 @@ class Task:
         if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
             raise NjfError(f"task {self.name}: live_check_px={check!r} must be a distance in model "
                            "pixels, 0 (no check) or more")
+        if self.final_alignment not in FINAL_ALIGNMENTS:
+            raise NjfError(f"task {self.name}: final_alignment={self.final_alignment!r} must be one of "
+                           f"{', '.join(FINAL_ALIGNMENTS)}")
         if self.live_check_action not in LIVE_CHECK_ACTIONS:
             raise NjfError(f"task {self.name}: live_check_action={self.live_check_action!r} must be one of "
                            f"{', '.join(LIVE_CHECK_ACTIONS)}")
@@ -141,8 +153,8 @@ class Task:
             middles = (commands[:-1] + commands[1:]) / 2
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
-                "advance_after", "final_patience", "live_check_px", "live_check_action", "points", "track_scale",
-                "description"}
+                "advance_after", "final_patience", "live_check_px", "live_check_action", "final_alignment",
+                "points", "track_scale", "description"}
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -572,18 +584,30 @@ MASK_WINDOW_PX = 6  # half-width of the weighted windows, tracking pixels
 MASK_PYRAMID_LEVELS = 1  # scales the weighted refinement runs over, coarse to fine (1: the tracking resolution only)
 
 
+def _robot_weights(reference: Reference, k: int, views: Views) -> np.ndarray:
+    """(h, w) at the tracking resolution: reference frame k's field opacity upsampled, weighted
+    2 opacity - 1 clipped to [0, 1], so that a pixel counts only where the field is more sure of the
+    robot than not (the edge of a link, half table, counts little)."""
+    opacity = cv2.resize(reference.masks[k], views.track_size, interpolation=cv2.INTER_LINEAR)
+    return np.clip(2.0 * opacity - 1.0, 0.0, 1.0)
+
+
 def _templates(reference: Reference, k: int, views: Views, levels: int = 1):
-    """Reference frame k's weighted template windows (cached), finest level first: the field's
-    opacity upsampled to the tracking resolution, weighted 2 opacity - 1 clipped to [0, 1] so that a
-    pixel counts only where the field is more sure of the robot than not (the edge of a link, half
-    table, counts little); ``levels`` scales of them."""
+    """Reference frame k's weighted template windows (cached), finest level first, weighted by
+    :func:`_robot_weights`; ``levels`` scales of them."""
     if (k, levels) not in reference.templates:
-        opacity = cv2.resize(reference.masks[k], views.track_size, interpolation=cv2.INTER_LINEAR)
-        weights = np.clip(2.0 * opacity - 1.0, 0.0, 1.0)
-        reference.templates[k, levels] = template_pyramid(reference.gray[k], weights,
+        reference.templates[k, levels] = template_pyramid(reference.gray[k], _robot_weights(reference, k, views),
                                                           views.to_track(reference.tracks[:, k]), levels,
                                                           radius=MASK_WINDOW_PX)
     return reference.templates[k, levels]
+
+
+def image_target(reference: Reference, k: int, views: Views) -> ImageTarget:
+    """Reference frame k as the live image's target (control.ImageTarget), weighted on its robot pixels
+    as the tracker's templates are (:func:`_robot_weights`); without the reference's masks, every pixel."""
+    weights = np.ones(reference.gray[k].shape, np.float32) if reference.masks is None \
+        else _robot_weights(reference, k, views)
+    return ImageTarget(blur_gray(reference.gray[k]), weights, views.scale)
 
 
 # Off: the loop measured worse with it on the fresh seed-4 run (MIT seeds 0-2 3.9, 12.8, 9.6 mm against
@@ -777,6 +801,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     lowest, since_lowest = np.inf, 0  # at the last reference step: its lowest RMS, and commands since
     prior = None  # where the tracker found the points on the previous frame (with CARRY_PRIOR)
     last_frame = None  # the previous frame (tracking gray, positions, held) for the task's live check
+    final_image = None  # the last reference frame as the image target (task.final_alignment "image"), once there
     # A worker for the encoder, with the torch threads the loop has (set per thread).
     encoder = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(torch.get_num_threads(),)) \
         if njf is not None and overlap_encode else None
@@ -856,18 +881,22 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
                 continue  # the next target from the same frame: no command was sent, no step spent
             if step == task.max_steps:
                 break
+            aligning = task.final_alignment == "image" and task.targets == "2d" and k == K_ref - 1
+            if aligning and final_image is None:
+                final_image = image_target(reference, K_ref - 1, views)
+            alignment = dict(image_target=final_image, live_gray=live_gray) if aligning else {}
             if baseline is not None:
                 baseline.observe(points, visible)
                 start = time.perf_counter()
-                du = baseline.step(points, targets, visible, u)
+                du = baseline.step(points, targets, visible, u, **alignment)
                 times["solve"].append(time.perf_counter() - start)
                 times["total"].append(t_track + times["solve"][-1])
             else:
                 goal = targets if task.targets == "2d" else reference.world_points[:, k]
                 if encoding is not None:
-                    out = njf.step(None, points, goal, visible, u, encoded=encoding.result())
+                    out = njf.step(None, points, goal, visible, u, encoded=encoding.result(), **alignment)
                 else:
-                    out = njf.step(views.input_image(rgb), points, goal, visible, u)
+                    out = njf.step(views.input_image(rgb), points, goal, visible, u, **alignment)
                 for name, seconds in out.timings_s.items():
                     times[name].append(seconds)
                 times["total"].append(step_latency_s(t_track, t_ready if encoding is not None else None,

@@ -48,6 +48,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 import torch
 
@@ -190,6 +191,64 @@ def huber_weights(error: np.ndarray, scale: float) -> np.ndarray:
     """Per-point weights (N,) of a Huber loss on the error's length: 1 within ``scale``, scale / |e| beyond."""
     length = np.linalg.norm(np.asarray(error, np.float64), axis=-1)
     return np.minimum(1.0, scale / np.maximum(length, 1e-12))
+
+
+# --- the image itself as the target ----------------------------------------------------------------
+
+IMAGE_WINDOW_PX = 5  # half-width of the window around each point's target the image residual is taken over, tracking px
+IMAGE_BLUR_PX = 1.5  # Gaussian blur (sigma, tracking px) of both frames: a residual linear over a pixel or two
+IMAGE_MIN_WEIGHT = 0.5  # a window pixel counts only where the target frame shows the robot at least this surely
+
+
+def blur_gray(gray: np.ndarray) -> np.ndarray:
+    """A grey frame as the image residual takes it: float32, blurred by IMAGE_BLUR_PX."""
+    return cv2.GaussianBlur(np.asarray(gray, np.float32), (0, 0), IMAGE_BLUR_PX)
+
+
+@dataclass
+class ImageTarget:
+    """A frame for the live image to match, on the pixels that show the robot: photometric servoing in
+    command space. A point tracker's reading of a point near its target is biased (it reports part of
+    the way, and it is steered by appearance changes), and along the arm's weakly seen directions a
+    twentieth of a pixel of that bias is millimetres. The image residual has no tracker in it: it is
+    zero exactly where the live frame shows the robot as the target frame does.
+
+    Each point's window around its target pixel moves with the point: the live image there after a
+    command change δu is, to first order, I(x) - ∇I(x) · s J_i δu (J_i: the point's 2D Jacobian in model
+    px, s: tracking px per model px), so the step solves  min Σ w(x) (I(x) - T(x) - ∇I(x) s J_i δu)²
+    over the windows' robot pixels, with the same damping and bounds as the points' solve."""
+
+    gray: np.ndarray     # (h, w) float32: the target frame at the tracking resolution, blurred (blur_gray)
+    weights: np.ndarray  # (h, w) in [0, 1]: how surely each pixel of the target frame shows the robot
+    scale: float         # tracking px per model px
+
+    def rows(self, live_gray: np.ndarray, targets: np.ndarray, J: np.ndarray):
+        """(A (M, n), b (M,), weights (M,)) of the residual over the windows around ``targets`` (N, 2,
+        model px) for points with 2D Jacobians ``J`` (N, 2, n, model px); ``live_gray`` unblurred."""
+        live = blur_gray(live_gray)
+        grad_y, grad_x = np.gradient(live)
+        height, width = live.shape
+        offsets = np.arange(-IMAGE_WINDOW_PX, IMAGE_WINDOW_PX + 1)
+        dy, dx = np.meshgrid(offsets, offsets, indexing="ij")
+        centres = np.rint((np.asarray(targets, np.float64) + 0.5) * self.scale - 0.5).astype(int)
+        xs = np.clip(centres[:, 0, None, None] + dx, 0, width - 1).reshape(len(centres), -1)
+        ys = np.clip(centres[:, 1, None, None] + dy, 0, height - 1).reshape(len(centres), -1)
+        weights = self.weights[ys, xs]
+        counted = weights >= IMAGE_MIN_WEIGHT
+        gradient = np.stack([grad_x[ys, xs], grad_y[ys, xs]], axis=-1)  # (N, window, 2)
+        A = np.einsum("pmc,pcn->pmn", gradient, self.scale * np.asarray(J, np.float64))
+        b = (live[ys, xs] - self.gray[ys, xs]).astype(np.float64)
+        return A[counted], b[counted], weights[counted].astype(np.float64)
+
+
+def solve_image(J: np.ndarray, targets: np.ndarray, live_gray: np.ndarray, target: ImageTarget, u: np.ndarray,
+                params: ControlParams = ControlParams()) -> np.ndarray:
+    """δu (n,) that brings the live image onto ``target`` around the points' targets (N, 2) through their
+    2D Jacobians J (N, 2, n), by damped least squares on the command bounds (:class:`ImageTarget`)."""
+    A, b, weights = target.rows(live_gray, targets, J)
+    if len(b) == 0:
+        return np.zeros(len(u))
+    return solve_dls(A[:, None, :], b[:, None], u, replace(params, method="dls"), weights)
 
 
 # --- Jacobians of tracked pixels ----------------------------------------------------------------
@@ -381,9 +440,13 @@ class JacobianController:
         return EncodedFrame(encoding, time.perf_counter() - start)
 
     def step(self, image: np.ndarray | None, points: np.ndarray, targets: np.ndarray, visible: np.ndarray,
-             u: np.ndarray, encoded: EncodedFrame | None = None) -> StepResult:
+             u: np.ndarray, encoded: EncodedFrame | None = None, image_target: ImageTarget | None = None,
+             live_gray: np.ndarray | None = None) -> StepResult:
         """One command change; ``encoded``: the frame already encoded (:meth:`encode`; ``image`` may
-        then be None), or None to encode ``image`` here."""
+        then be None), or None to encode ``image`` here. With ``image_target`` (2D targets) the step
+        solves on the image residual of ``live_gray`` (the frame at the tracking resolution) around the
+        points' targets instead of on the points' own error (:class:`ImageTarget`), undamped by the trust
+        region: what it judges is the points' error, which this step does not aim at."""
         p, timings, corrected, J_model = self.params, {}, False, None
         if encoded is None:
             encoded = self.encode(image, u)
@@ -436,7 +499,12 @@ class JacobianController:
         # to their limits.
         if used.sum() < p.min_points:
             used = np.zeros_like(used)
-        du = solve(J[used], error[used], u, damped) if used.any() else np.zeros(len(u))
+        if not used.any():
+            du = np.zeros(len(u))
+        elif image_target is not None and targets.shape[-1] == 2:
+            du = solve_image(J[used], np.asarray(targets, np.float64)[used], live_gray, image_target, u, p)
+        else:
+            du = solve(J[used], error[used], u, damped)
         if used.any():
             predicted = np.where(used[:, None], error - np.einsum("ndk,k->nd", np.nan_to_num(J), du), 0.0)
             self._last_step = (np.array(targets, np.float64), used, np.where(used[:, None], error, 0.0), predicted)

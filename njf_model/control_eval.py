@@ -76,14 +76,16 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
             track_scale: float | None = None, seed: int = 0, threads: int = 1, progress=None,
             tracking: str = "lk", oracle_error: OracleError | None = None,
             max_advance: int | None = None, live_check_px: float | None = None,
-            live_check_action: str | None = None, refine_levels: int | None = None,
+            live_check_action: str | None = None, final_alignment: str | None = None,
+            refine_levels: int | None = None,
             overlap_encode: bool = OVERLAP_ENCODE) -> tuple[dict, dict]:
     """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
     ``tracking="oracle"`` gives both controllers the sim's true point positions instead of the
     tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
     ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates.
     ``track_scale`` (tracking resolution / the run's) overrides the task's, whose default is 2.5;
-    ``max_advance``, ``live_check_px`` and ``live_check_action`` override the task's (closed_loop.Task).
+    ``max_advance``, ``live_check_px``, ``live_check_action`` and ``final_alignment`` override the task's
+    (closed_loop.Task).
     ``refine_levels``: the scales of the tracker's weighted refinement (closed_loop.locate; default
     closed_loop.MASK_PYRAMID_LEVELS). ``overlap_encode``: NJF encodes each frame on a second thread
     while its points are tracked (closed_loop.run_loop; the same commands, a shorter step)."""
@@ -100,7 +102,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     task = replace(task, **({"max_steps": max_steps} if max_steps else {}), **({"targets": targets} if targets else {}),
                    **({"max_advance": max_advance} if max_advance is not None else {}),
                    **({"live_check_px": live_check_px} if live_check_px is not None else {}),
-                   **({"live_check_action": live_check_action} if live_check_action is not None else {}))
+                   **({"live_check_action": live_check_action} if live_check_action is not None else {}),
+                   **({"final_alignment": final_alignment} if final_alignment is not None else {}))
     capture = manifest.cameras[0]
     camera = camera or task.camera
     size = tuple(model.resolution)
@@ -115,7 +118,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "thresholds_px": {"advance": task.advance_px, "final": task.final_px}, "max_steps": task.max_steps,
                 "max_advance": task.max_advance, "advance_after": task.advance_after,
                 "final_patience": task.final_patience, "live_check_px": task.live_check_px,
-                "live_check_action": task.live_check_action,
+                "live_check_action": task.live_check_action, "final_alignment": task.final_alignment,
                 "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
     pictures = {}

@@ -16,8 +16,8 @@ from conftest import njf, tiny_finger_shards
 from njf_model import control
 from njf_model.broyden import BroydenController
 from njf_model.cameras import project
-from njf_model.control import (ControlParams, JacobianController, box_qp, huber_weights, projection_jacobians, solve,
-                               surface_jacobians)
+from njf_model.control import (ControlParams, ImageTarget, JacobianController, blur_gray, box_qp, huber_weights,
+                               projection_jacobians, solve, solve_image, surface_jacobians)
 from njf_model.field import FieldOutputs
 
 TINY = ["--set", "batch_size=2", "--set", "rays_per_image=96", "--set", "coarse_samples=10", "--set",
@@ -273,6 +273,33 @@ def test_with_judge_sigmas_a_shortfall_within_the_measurement_noise_leaves_the_d
     assert judged(ControlParams(judge_sigmas=2.0), noisy) == 1.0
     # a step that achieved nothing at every point is short however it is judged
     assert judged(ControlParams(judge_sigmas=2.0), before.copy()) == 4.0
+
+
+def test_servoing_on_the_image_brings_a_shifted_frame_back_onto_its_target_exactly() -> None:
+    # The robot's image moves by the shift d plus s M u (tracking px; M: model px per unit command, every
+    # point's 2D Jacobian), so only u* = -M⁻¹ d / s shows the target frame again. The image residual, solved
+    # through the points' Jacobians, walks there, with no tracker in between.
+    rng = np.random.default_rng(3)
+    scale, shift, M = 4.0, np.array([1.3, -0.9]), np.array([[1.0, 0.3], [-0.2, 1.0]])
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2.0)
+    targets = np.array([[x, y] for x in (10.0, 20.0, 30.0) for y in (8.0, 15.0, 22.0)])  # model px (40x30)
+    J = np.repeat(M[None], len(targets), axis=0)
+    target = ImageTarget(blur_gray(texture), np.ones(texture.shape, np.float32), scale)
+    goal = -np.linalg.solve(M, shift) / scale
+
+    def filmed(u):
+        dx, dy = shift + scale * M @ u
+        return cv2.warpAffine(texture, np.float32([[1, 0, dx], [0, 1, dy]]), (160, 120), flags=cv2.INTER_CUBIC,
+                              borderMode=cv2.BORDER_REFLECT)
+    u, params = np.zeros(2), ControlParams(damping=1e-6, max_step=1.0)
+    first = solve_image(J, targets, filmed(u), target, u, params)
+    assert np.linalg.norm(first - goal) < 0.2 * np.linalg.norm(goal)  # one linear step: most of the way
+    for _ in range(6):
+        u = u + solve_image(J, targets, filmed(u), target, u, params)
+    np.testing.assert_allclose(u, goal, atol=2e-3)
+    # pixels the target frame does not show as robot are left out: none left, no step
+    nowhere = ImageTarget(target.gray, np.zeros(texture.shape, np.float32), scale)
+    assert np.array_equal(solve_image(J, targets, filmed(np.zeros(2)), nowhere, np.zeros(2), params), np.zeros(2))
 
 
 def test_broyden_learns_a_linear_plant() -> None:
@@ -586,6 +613,35 @@ def test_the_tasks_live_check_runs_in_the_loop_and_is_reported(finger_run, tmp_p
     assert [unseen(t) for t in traces["drop"][:3]] == [False, True, False]
 
 
+def test_the_last_reference_step_servos_on_the_image_when_the_task_says_so(finger_run, tmp_path: Path,
+                                                                          monkeypatch) -> None:
+    import njf_model.broyden as broyden
+    import njf_model.control as controller
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    calls = []
+    for module in (controller, broyden):  # the NJF controller's solve and the baseline's
+        solve_on_image = module.solve_image
+        monkeypatch.setattr(module, "solve_image",
+                            lambda *a, f=solve_on_image, m=module.__name__, **k: calls.append(m) or f(*a, **k))
+    # every step but the last reads as reached at once; the last (final_px 0) is servoed on to the step limit
+    task = str(write_task(tmp_path, advance_px=1e3, final_px=0.0, max_steps=12, interpolate=1))
+    for alignment in ("points", "image"):
+        calls.clear()
+        document, _ = control(run, task, dataset=dataset, final_alignment=alignment)
+        assert document["final_alignment"] == alignment
+        njf_trace = document["scenarios"]["clean"]["distance_to_goal"]
+        # three reference steps: the first two reached, the last never (final_px 0)
+        assert document["scenarios"]["clean"]["reference_steps_done"] == 2
+        at_last = sum(t["reference_step"] == 2 for t in njf_trace[:-1])  # commands sent at the last step
+        assert at_last > 0
+        if alignment == "points":
+            assert calls == []
+        else:  # once per NJF command at the last step, and for the baseline's commands there too
+            assert calls.count("njf_model.control") == at_last and "njf_model.broyden" in calls
+
+
 def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, tmp_path: Path) -> None:
     from njf_data.errors import NjfError
     from njf_model.closed_loop import Task
@@ -618,6 +674,8 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
             Task.from_json(json.loads(write_task(tmp_path, live_check_px=bad).read_text()))
     with pytest.raises(NjfError, match="live_check_action='keep' must be one of drop, follow"):
         Task.from_json(json.loads(write_task(tmp_path, live_check_action="keep").read_text()))
+    with pytest.raises(NjfError, match="final_alignment='pixels' must be one of points, image"):
+        Task.from_json(json.loads(write_task(tmp_path, final_alignment="pixels").read_text()))
     with pytest.raises(NjfError, match="targets='world' must be one of 2d, 3d"):
         Task.from_json(json.loads(write_task(tmp_path, targets="world").read_text()))
 
