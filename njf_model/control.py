@@ -100,6 +100,11 @@ class ControlParams:
     # are metres, and a scale of a few units leaves every weight at 1. The NJF controller's only: the
     # Broyden baseline solves without it (njf_model/broyden.py).
     robust_px: float = 0.0
+    # λ of the image residual's solve (ImageTarget), relative to its normal matrix's mean diagonal as
+    # ``damping`` is. Lower than the points': the residual has no tracker noise in it, and along the arm's
+    # weakly seen directions 0.02 let a step make a tenth of the way, so loops hovered millimetres off
+    # (docs/control-history.md, fifty-seventh session).
+    image_damping: float = 0.0015
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -244,11 +249,12 @@ class ImageTarget:
 def solve_image(J: np.ndarray, targets: np.ndarray, live_gray: np.ndarray, target: ImageTarget, u: np.ndarray,
                 params: ControlParams = ControlParams()) -> np.ndarray:
     """δu (n,) that brings the live image onto ``target`` around the points' targets (N, 2) through their
-    2D Jacobians J (N, 2, n), by damped least squares on the command bounds (:class:`ImageTarget`)."""
+    2D Jacobians J (N, 2, n), by least squares damped by ``params.image_damping`` on the command bounds
+    (:class:`ImageTarget`)."""
     A, b, weights = target.rows(live_gray, targets, J)
     if len(b) == 0:
         return np.zeros(len(u))
-    return solve_dls(A[:, None, :], b[:, None], u, replace(params, method="dls"), weights)
+    return solve_dls(A[:, None, :], b[:, None], u, replace(params, method="dls", damping=params.image_damping), weights)
 
 
 # --- Jacobians of tracked pixels ----------------------------------------------------------------

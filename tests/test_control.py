@@ -291,7 +291,7 @@ def test_servoing_on_the_image_brings_a_shifted_frame_back_onto_its_target_exact
         dx, dy = shift + scale * M @ u
         return cv2.warpAffine(texture, np.float32([[1, 0, dx], [0, 1, dy]]), (160, 120), flags=cv2.INTER_CUBIC,
                               borderMode=cv2.BORDER_REFLECT)
-    u, params = np.zeros(2), ControlParams(damping=1e-6, max_step=1.0)
+    u, params = np.zeros(2), ControlParams(image_damping=1e-6, max_step=1.0)
     first = solve_image(J, targets, filmed(u), target, u, params)
     assert np.linalg.norm(first - goal) < 0.2 * np.linalg.norm(goal)  # one linear step: most of the way
     for _ in range(6):
