@@ -6,12 +6,14 @@ in the live frame (``closed_loop.locate``: pyramidal Lucas-Kanade forward and ba
 mask that covers every window, so every point is refined; ``--tracking lk-plain``: without the
 refinement), encoding the frame (on a second thread while the points are located, as the loop does;
 ``--serial-encode``: one after the other), rendering the points'
-surface Jacobians (depth-guided after the first step) and the bounded damped least-squares solve. The sim's physics and rendering, which
+surface Jacobians (depth-guided after the first step) and the bounded damped least-squares solve
+(``--final-alignment image``: the solve on the image residual, as the last reference step of a task with
+``final_alignment`` "image" runs it). The sim's physics and rendering, which
 stand in for the camera and the robot, are not timed. With ``--run`` a trained run is timed;
 otherwise a field of the default configuration with untrained weights (the same cost).
 
     PYTHONPATH=. python benchmarks/bench_control.py [--run RUN] [--points 200] [--threads 1] [--tracking lk|lk-plain]
-        [--refine-levels N] [--serial-encode]
+        [--refine-levels N] [--serial-encode] [--final-alignment points|image]
 
 Prints one JSON object naming the machine and its load average.
 """
@@ -34,8 +36,8 @@ import torch  # noqa: E402
 
 from bench_inference import default_model  # noqa: E402
 from machine import add_allocator_option, apply_allocator_option, machine  # noqa: E402
-from njf_model.closed_loop import (MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Reference, Views, locate,  # noqa: E402
-                                   step_latency_s)
+from njf_model.closed_loop import (FINAL_ALIGNMENTS, MASK_PYRAMID_LEVELS, OVERLAP_ENCODE, Reference,  # noqa: E402
+                                   Views, image_target, locate, step_latency_s)
 from njf_model.control import ControlParams, JacobianController  # noqa: E402
 from njf_model.inference import TrainedModel  # noqa: E402
 
@@ -52,6 +54,8 @@ def main() -> None:
                         help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
     parser.add_argument("--serial-encode", dest="overlap_encode", action="store_false", default=OVERLAP_ENCODE,
                         help="encode after locating the points, not beside it")
+    parser.add_argument("--final-alignment", choices=FINAL_ALIGNMENTS, default="points",
+                        help="time the points' solve or the image residual's (the last reference step's)")
     add_allocator_option(parser)
     args = parser.parse_args()
     apply_allocator_option(args)
@@ -73,6 +77,8 @@ def main() -> None:
                           commands=np.zeros((1, 0)),
                           masks=np.ones((1, height, width), np.float32) if args.tracking == "lk" else None)
     u = np.zeros(len(model.command_names))
+    alignment = dict(image_target=image_target(reference, 0, views), live_gray=frame[..., 0]) \
+        if args.final_alignment == "image" else {}
     times = {"track": [], "encode": [], "render": [], "solve": [], "total": []}
     with ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(args.threads,)) as encoder:
         for step in range(args.steps + 1):
@@ -84,7 +90,7 @@ def main() -> None:
             encoded = encoding.result() if encoding is not None else None
             t_ready = time.perf_counter() - start
             out = controller.step(image, points, points + rng.normal(size=points.shape), np.ones(args.points, bool), u,
-                                  encoded=encoded)
+                                  encoded=encoded, **alignment)
             if step == 0:
                 continue  # the first step renders every ray coarse-to-fine; later ones are depth-guided
             times["track"].append(t_track)
@@ -96,7 +102,7 @@ def main() -> None:
                       "system_allocator": args.system_allocator,
                       "threads": args.threads, "tracking": args.tracking,
                       "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
-                      "resolution": [width, height], "track_resolution": [tw, th],
+                      "final_alignment": args.final_alignment, "resolution": [width, height], "track_resolution": [tw, th],
                       "points": args.points, "run": str(args.run) if args.run else None,
                       "median_ms": median_ms, "loop_hz": 1000.0 / median_ms["total"],
                       "model_hz": 1000.0 / (median_ms["encode"] + median_ms["render"] + median_ms["solve"])},
