@@ -60,6 +60,17 @@ def control_options(func):
                      help="Scales the tracker's weighted refinement runs over, coarse to fine (1: the tracking "
                           "resolution only). 3 follows a link further than one window; measured in "
                           "docs/control-history.md (forty-fifth session)."),
+        click.option("--live-check-px", type=click.FloatRange(min=0),
+                     help="Judge each reference match against where the live video takes the point; a match "
+                          "further than this many px off is contradicted (0: off) [default: the task's]."),
+        click.option("--live-check-action", type=click.Choice(["drop", "follow"]),
+                     help="What a contradicted match becomes: not seen, or where the live video took the point "
+                          "[default: the task's]."),
+        click.option("--final-alignment", type=click.Choice(["points", "image"]),
+                     help="What the last reference step servos on: the tracked points, or the live image's "
+                          "difference from the last reference frame [default: the task's]. With a run whose "
+                          "Jacobian sees the command, image with --live-check-px 1 --live-check-action follow "
+                          "--refine-levels 3 is what met 3 mm on poppy (docs/control.md)."),
         click.option("--overlap-encode/--serial-encode", default=True, show_default=True,
                      help="Encode each frame on a second thread while its points are tracked (the same "
                           "commands; on two cores a step takes the longer of the two, not their sum), or "
@@ -79,8 +90,8 @@ def control_options(func):
 
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
-         min_points, robust_px, max_step, correction, always_correct, tracking, refine_levels, overlap_encode, seed,
-         out, quiet,
+         min_points, robust_px, max_step, correction, always_correct, tracking, refine_levels, live_check_px,
+         live_check_action, final_alignment, overlap_encode, seed, out, quiet,
          as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
@@ -96,7 +107,8 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
     document, pictures = control(run, task, dataset=dataset, camera=camera, scenarios=scenarios,
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking, refine_levels=refine_levels,
-                                 overlap_encode=overlap_encode, seed=seed)
+                                 live_check_px=live_check_px, live_check_action=live_check_action,
+                                 final_alignment=final_alignment, overlap_encode=overlap_encode, seed=seed)
     paths = write_pictures(document, pictures, out or run / "control")
     return document, paths
 

@@ -856,6 +856,22 @@ def test_the_trackers_refinement_scales_are_taken_recorded_and_checked(finger_ru
         control(run, str(task), dataset=dataset, controllers=("njf",), refine_levels=0)
 
 
+def test_the_command_line_sets_the_live_check_and_the_last_steps_alignment_over_the_tasks(finger_run, tmp_path: Path,
+                                                                                       capsys) -> None:
+    dataset, run = finger_run
+    task = write_task(tmp_path, max_steps=2)
+    common = ("control", run, "--task", task, "--dataset", dataset, "--out", tmp_path / "out", "--json")
+    assert njf(*common) == 0
+    document = json.loads(capsys.readouterr().out)  # the task's own: no check, the points
+    assert (document["live_check_px"], document["live_check_action"], document["final_alignment"]) == (0, "drop",
+                                                                                                        "points")
+    assert njf(*common, "--live-check-px", "0.5", "--live-check-action", "follow", "--final-alignment", "image") == 0
+    document = json.loads(capsys.readouterr().out)
+    assert (document["live_check_px"], document["live_check_action"], document["final_alignment"]) == (0.5, "follow",
+                                                                                                        "image")
+    assert njf(*common, "--final-alignment", "pixels") != 0
+
+
 def test_encoding_beside_the_tracker_sends_the_same_commands_as_one_after_the_other(finger_run, tmp_path: Path,
                                                                                   capsys) -> None:
     from njf_model.control_eval import control
