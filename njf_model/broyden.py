@@ -12,7 +12,9 @@ s = (x_1, y_1, ..., x_N, y_N) (2N,) per normalised command (2N x n), is estimate
   update from the motion actually observed:  J <- J + α (Δs - J Δu) Δuᵀ / (Δuᵀ Δu).
   The NJF controller's Huber scale (``robust_px``) is not applied: it made this baseline worse
   on every task it was measured on (docs/control-history.md), and a setting tried on NJF should
-  not weaken the baseline it is compared with.
+  not weaken the baseline it is compared with. At the last reference step of a task whose
+  ``final_alignment`` is "image", the solve is on the image residual through this estimate instead,
+  as the NJF controller's is through the field's Jacobians (:func:`njf_model.control.solve_image`).
 
 Points not seen in both frames are left out of the update (their rows keep their estimate).
 """

@@ -215,13 +215,15 @@ class ImageTarget:
     """A frame for the live image to match, on the pixels that show the robot: photometric servoing in
     command space. A point tracker's reading of a point near its target is biased (it reports part of
     the way, and it is steered by appearance changes), and along the arm's weakly seen directions a
-    twentieth of a pixel of that bias is millimetres. The image residual has no tracker in it: it is
-    zero exactly where the live frame shows the robot as the target frame does.
+    tenth of a pixel of that bias is millimetres. The image residual has no tracker reading in it (the
+    tracker only says which points' windows count): it is zero exactly where the live frame shows the
+    robot as the target frame does.
 
     Each point's window around its target pixel moves with the point: the live image there after a
     command change δu is, to first order, I(x) - ∇I(x) · s J_i δu (J_i: the point's 2D Jacobian in model
     px, s: tracking px per model px), so the step solves  min Σ w(x) (I(x) - T(x) - ∇I(x) s J_i δu)²
-    over the windows' robot pixels, with the same damping and bounds as the points' solve."""
+    over the windows' robot pixels, damped by ``image_damping`` on the points' bounds, always by damped
+    least squares (whatever ``method`` says). Near the frame's edge a window repeats the edge pixels."""
 
     gray: np.ndarray     # (h, w) float32: the target frame at the tracking resolution, blurred (blur_gray)
     weights: np.ndarray  # (h, w) in [0, 1]: how surely each pixel of the target frame shows the robot
@@ -251,6 +253,9 @@ def solve_image(J: np.ndarray, targets: np.ndarray, live_gray: np.ndarray, targe
     """δu (n,) that brings the live image onto ``target`` around the points' targets (N, 2) through their
     2D Jacobians J (N, 2, n), by least squares damped by ``params.image_damping`` on the command bounds
     (:class:`ImageTarget`)."""
+    if live_gray is None or np.shape(live_gray) != target.gray.shape:
+        raise ValueError(f"the image step needs the live frame at the target's resolution {target.gray.shape}, "
+                         f"not {None if live_gray is None else np.shape(live_gray)}")
     A, b, weights = target.rows(live_gray, targets, J)
     if len(b) == 0:
         return np.zeros(len(u))
@@ -505,9 +510,11 @@ class JacobianController:
         # to their limits.
         if used.sum() < p.min_points:
             used = np.zeros_like(used)
+        if image_target is not None and targets.shape[-1] != 2:
+            raise ValueError("the image step servos image points: pass 2D targets with image_target")
         if not used.any():
             du = np.zeros(len(u))
-        elif image_target is not None and targets.shape[-1] == 2:
+        elif image_target is not None:
             du = solve_image(J[used], np.asarray(targets, np.float64)[used], live_gray, image_target, u, p)
         else:
             du = solve(J[used], error[used], u, damped)

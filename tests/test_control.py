@@ -284,7 +284,12 @@ def test_servoing_on_the_image_brings_a_shifted_frame_back_onto_its_target_exact
     texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2.0)
     targets = np.array([[x, y] for x in (10.0, 20.0, 30.0) for y in (8.0, 15.0, 22.0)])  # model px (40x30)
     J = np.repeat(M[None], len(targets), axis=0)
-    target = ImageTarget(blur_gray(texture), np.ones(texture.shape, np.float32), scale)
+    # the robot: only the 11x11 windows round the targets' tracking pixels, so windows put elsewhere
+    # (round the targets' model px, say) count nothing and make no step
+    robot = np.zeros(texture.shape, np.float32)
+    for x, y in np.rint((targets + 0.5) * scale - 0.5).astype(int):
+        robot[y - 5:y + 6, x - 5:x + 6] = 1.0
+    target = ImageTarget(blur_gray(texture), robot, scale)
     goal = -np.linalg.solve(M, shift) / scale
 
     def filmed(u):
@@ -300,6 +305,8 @@ def test_servoing_on_the_image_brings_a_shifted_frame_back_onto_its_target_exact
     # pixels the target frame does not show as robot are left out: none left, no step
     nowhere = ImageTarget(target.gray, np.zeros(texture.shape, np.float32), scale)
     assert np.array_equal(solve_image(J, targets, filmed(np.zeros(2)), nowhere, np.zeros(2), params), np.zeros(2))
+    with pytest.raises(ValueError, match="live frame at the target's resolution"):
+        solve_image(J, targets, filmed(u)[:60], target, u, params)
 
 
 def test_broyden_learns_a_linear_plant() -> None:
@@ -858,6 +865,13 @@ def test_the_trackers_refinement_scales_are_taken_recorded_and_checked(finger_ru
 
 def test_the_command_line_sets_the_live_check_and_the_last_steps_alignment_over_the_tasks(finger_run, tmp_path: Path,
                                                                                        capsys) -> None:
+    from njf_cli.control_commands import control_options
+    from njf_model.closed_loop import FINAL_ALIGNMENTS, LIVE_CHECK_ACTIONS
+
+    # the command line's choices (written out to keep its import light) are the loop's
+    choices = {p.name: tuple(p.type.choices) for p in control_options(lambda: None).__click_params__
+               if p.name in ("final_alignment", "live_check_action")}
+    assert choices == {"final_alignment": FINAL_ALIGNMENTS, "live_check_action": LIVE_CHECK_ACTIONS}
     dataset, run = finger_run
     task = write_task(tmp_path, max_steps=2)
     common = ("control", run, "--task", task, "--dataset", dataset, "--out", tmp_path / "out", "--json")
