@@ -259,7 +259,7 @@ def solve_image(J: np.ndarray, targets: np.ndarray, live_gray: np.ndarray, targe
     A, b, weights = target.rows(live_gray, targets, J)
     if len(b) == 0:
         return np.zeros(len(u))
-    return solve_dls(A[:, None, :], b[:, None], u, replace(params, method="dls", damping=params.image_damping), weights)
+    return solve_dls(A[:, None, :], b[:, None], u, replace(params, damping=params.image_damping), weights)
 
 
 # --- Jacobians of tracked pixels ----------------------------------------------------------------
@@ -458,6 +458,8 @@ class JacobianController:
         solves on the image residual of ``live_gray`` (the frame at the tracking resolution) around the
         points' targets instead of on the points' own error (:class:`ImageTarget`), undamped by the trust
         region: what it judges is the points' error, which this step does not aim at."""
+        if image_target is not None and np.shape(targets)[-1] != 2:  # before any rendering is spent
+            raise ValueError("the image step servos image points: pass 2D targets with image_target")
         p, timings, corrected, J_model = self.params, {}, False, None
         if encoded is None:
             encoded = self.encode(image, u)
@@ -510,8 +512,6 @@ class JacobianController:
         # to their limits.
         if used.sum() < p.min_points:
             used = np.zeros_like(used)
-        if image_target is not None and targets.shape[-1] != 2:
-            raise ValueError("the image step servos image points: pass 2D targets with image_target")
         if not used.any():
             du = np.zeros(len(u))
         elif image_target is not None:
