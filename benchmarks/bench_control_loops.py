@@ -52,6 +52,8 @@ def main() -> None:
                         help="a contradicted match is dropped or followed [default: the task's]")
     parser.add_argument("--final-alignment", choices=FINAL_ALIGNMENTS,
                         help="the last reference step servoed on the points or on the image [default: the task's]")
+    parser.add_argument("--image-from-px", type=float,
+                        help="the image step takes over under this points' RMS, model px [default: the task's]")
     parser.add_argument("--targets", choices=TARGET_KINDS, help="image or world targets [default: the task's]")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
@@ -71,7 +73,7 @@ def main() -> None:
                               scenarios=(args.scenario,), params=params, track_scale=args.track_scale,
                               max_advance=args.max_advance, live_check_px=args.live_check_px,
                               live_check_action=args.live_check_action, final_alignment=args.final_alignment,
-                              targets=args.targets,
+                              image_from_px=args.image_from_px, targets=args.targets,
                               refine_levels=args.refine_levels, overlap_encode=args.overlap_encode)
         for name, result in controller_results(document["scenarios"][args.scenario], controllers):
             loops[name].append(summary(seed, result) | {"loop_hz": result.get("loop_hz")})
@@ -83,7 +85,7 @@ def main() -> None:
               "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "live_check_px": document["live_check_px"],
               "live_check_action": document["live_check_action"], "final_alignment": document["final_alignment"],
-              "track_resolution": document["track_resolution"], "film_resolution": document["film_resolution"],
+              "image_from_px": document["image_from_px"], "track_resolution": document["track_resolution"], "film_resolution": document["film_resolution"],
               "params": params.to_json(),
               "wall_s": time.perf_counter() - started, "njf": aggregate(loops["njf"])}
     if "broyden" in controllers:

@@ -70,7 +70,7 @@ def summary(seed: int, result: dict) -> dict:
             "final_tracking_error_px": result.get("final_tracking_error_px"),
             # per hinge, degrees: a loop ending off with one joint far out (the hand turned) reads apart from a spread one
             "final_joint_errors_deg": result.get("final_joint_errors_deg"),
-            "contradicted_matches": result.get("contradicted_matches")}
+            "contradicted_matches": result.get("contradicted_matches"), "image_steps": result.get("image_steps")}
 
 
 def controller_results(entry: dict, controllers: tuple[str, ...]):

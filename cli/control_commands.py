@@ -71,6 +71,9 @@ def control_options(func):
                           "difference from the last reference frame [default: the task's]. With a run whose "
                           "Jacobian sees the command, image with --live-check-px 1 --live-check-action follow "
                           "--refine-levels 3 is what met 3 mm on poppy (docs/control.md)."),
+        click.option("--image-from-px", type=click.FloatRange(min=0),
+                     help="With --final-alignment image: the image step takes over once the points' RMS is "
+                          "under this many px, and hands back over twice it (0: at once) [default: the task's]."),
         click.option("--overlap-encode/--serial-encode", default=True, show_default=True,
                      help="Encode each frame on a second thread while its points are tracked (the same "
                           "commands; on two cores a step takes the longer of the two, not their sum), or "
@@ -91,7 +94,7 @@ def control_options(func):
 
 def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_damping, damping_patience, judge_sigmas,
          min_points, robust_px, max_step, correction, always_correct, tracking, refine_levels, live_check_px,
-         live_check_action, final_alignment, overlap_encode, seed, out, quiet,
+         live_check_action, final_alignment, image_from_px, overlap_encode, seed, out, quiet,
          as_json, scenarios, controllers):
     from njf_model.control import ControlParams
     from njf_model.control_eval import control, write_pictures
@@ -108,7 +111,8 @@ def _run(run, task, camera, dataset, method, targets, max_steps, damping, fixed_
                                  controllers=controllers, params=params, max_steps=max_steps, targets=targets,
                                  progress=progress, tracking=tracking, refine_levels=refine_levels,
                                  live_check_px=live_check_px, live_check_action=live_check_action,
-                                 final_alignment=final_alignment, overlap_encode=overlap_encode, seed=seed)
+                                 final_alignment=final_alignment, image_from_px=image_from_px,
+                                 overlap_encode=overlap_encode, seed=seed)
     paths = write_pictures(document, pictures, out or run / "control")
     return document, paths
 

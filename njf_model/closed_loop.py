@@ -115,6 +115,13 @@ class Task:
     # image's difference is zero only where the robot is as filmed (docs/control-history.md,
     # fifty-seventh session). The stop stays the points' final_px.
     final_alignment: str = "points"
+    # With final_alignment "image": the image step takes over from the points' solve only once the points'
+    # RMS at the last reference step is under this (model px), and hands back to it while that RMS is
+    # over twice this (0: the image from the moment the last step is reached). The image residual is
+    # linear over a pixel or two; entered further off, its step follows whatever the frames' difference
+    # and the field's Jacobians say there, and where a distal column is wrong it turned a forearm a
+    # quarter turn the points would have brought back (docs/control-history.md, fifty-eighth session).
+    image_from_px: float = 0.0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
     description: str = ""
@@ -135,10 +142,11 @@ class Task:
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise NjfError(f"task {self.name}: {key}={value!r} must be a whole "
                                f"number of commands, 0 ({zero}) or more")
-        check = self.live_check_px
-        if not isinstance(check, (int, float)) or isinstance(check, bool) or check < 0:
-            raise NjfError(f"task {self.name}: live_check_px={check!r} must be a distance in model "
-                           "pixels, 0 (no check) or more")
+        for key, zero in (("live_check_px", "no check"), ("image_from_px", "the image throughout the last step")):
+            value = getattr(self, key)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
+                raise NjfError(f"task {self.name}: {key}={value!r} must be a distance in model "
+                               f"pixels, 0 ({zero}) or more")
         if self.final_alignment not in FINAL_ALIGNMENTS:
             raise NjfError(f"task {self.name}: final_alignment={self.final_alignment!r} must be one of "
                            f"{', '.join(FINAL_ALIGNMENTS)}")
@@ -154,7 +162,7 @@ class Task:
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
                 "advance_after", "final_patience", "live_check_px", "live_check_action", "final_alignment",
-                "points", "track_scale", "description"}
+                "image_from_px", "points", "track_scale", "description"}
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 
@@ -730,6 +738,7 @@ class LoopResult:
     # point matches the task's live check found wrong, summed over the tracking passes (a frame tracked
     # again after an advance, with no command sent, counts again)
     contradicted_matches: int = 0
+    image_steps: int = 0  # commands the image step solved for (task.final_alignment "image")
 
 
 # The NJF loop encodes each frame on a second thread while it tracks the points in it: the two need
@@ -763,6 +772,15 @@ class OracleError:
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
+
+
+def image_step_on(on: bool, rms_px: float, gate_px: float) -> bool:
+    """Whether the image step has the last reference step after a frame whose points read ``rms_px``
+    (Task.image_from_px): it takes over under ``gate_px`` and keeps it up to twice that, so a reading
+    that hovers at the gate does not switch the solve back and forth; always, with no gate (0)."""
+    if not gate_px:
+        return True
+    return rms_px <= 2.0 * gate_px if on else rms_px < gate_px
 
 
 def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, controller: str, *, model=None,
@@ -802,6 +820,7 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
     prior = None  # where the tracker found the points on the previous frame (with CARRY_PRIOR)
     last_frame = None  # the previous frame (tracking gray, positions, held) for the task's live check
     final_image = None  # the last reference frame as the image target (task.final_alignment "image"), once there
+    image_on = False  # the image step has the last reference step (task.image_from_px)
     # A worker for the encoder, with the torch threads the loop has (set per thread).
     encoder = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(torch.get_num_threads(),)) \
         if njf is not None and overlap_encode else None
@@ -881,7 +900,10 @@ def run_loop(world: SimWorld, reference: Reference, task: Task, views: Views, co
                 continue  # the next target from the same frame: no command was sent, no step spent
             if step == task.max_steps:
                 break
-            aligning = task.final_alignment == "image" and task.targets == "2d" and k == K_ref - 1
+            if task.final_alignment == "image" and task.targets == "2d" and k == K_ref - 1:
+                image_on = image_step_on(image_on, rms, task.image_from_px)
+            aligning = image_on
+            result.image_steps += int(aligning)
             if aligning and final_image is None:
                 final_image = image_target(reference, K_ref - 1, views)
             alignment = dict(image_target=final_image, live_gray=live_gray) if aligning else {}

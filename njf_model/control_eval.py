@@ -53,7 +53,7 @@ def _summary(result, reference, world) -> dict:
             "steps": result.steps, "reached": result.reached, "stop_reason": result.stop_reason,
             "reference_steps_done": result.reference_steps_done, "reference_steps": len(reference.commands),
             "corrected_steps": result.corrected_steps, "skipped_reference_steps": result.skipped_reference_steps,
-            "contradicted_matches": result.contradicted_matches,
+            "contradicted_matches": result.contradicted_matches, "image_steps": result.image_steps,
             "latency_ms": result.timings_ms, "loop_hz": 1000.0 / rate if rate else None,
             "distance_to_goal": [{k: t[k] for k in ("step", "reference_step", "rms_px", "marker_error_mm",
                                                     "goal_error_mm", "max_joint_error_deg", "tracking_error_px",
@@ -77,6 +77,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
             tracking: str = "lk", oracle_error: OracleError | None = None,
             max_advance: int | None = None, live_check_px: float | None = None,
             live_check_action: str | None = None, final_alignment: str | None = None,
+            image_from_px: float | None = None,
             refine_levels: int | None = None,
             overlap_encode: bool = OVERLAP_ENCODE) -> tuple[dict, dict]:
     """Run the task's closed loop per scenario and controller; (metrics document, pictures' data).
@@ -84,7 +85,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     tracker's (njf_model.closed_loop.run_loop): the controller measured apart from the tracker;
     ``oracle_error`` corrupts those positions (closed_loop.OracleError) to measure what it tolerates.
     ``track_scale`` (tracking resolution / the run's) overrides the task's, whose default is 2.5;
-    ``max_advance``, ``live_check_px``, ``live_check_action`` and ``final_alignment`` override the task's
+    ``max_advance``, ``live_check_px``, ``live_check_action``, ``final_alignment`` and ``image_from_px`` override the task's
     (closed_loop.Task).
     ``refine_levels``: the scales of the tracker's weighted refinement (closed_loop.locate; default
     closed_loop.MASK_PYRAMID_LEVELS). ``overlap_encode``: NJF encodes each frame on a second thread
@@ -103,7 +104,8 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                    **({"max_advance": max_advance} if max_advance is not None else {}),
                    **({"live_check_px": live_check_px} if live_check_px is not None else {}),
                    **({"live_check_action": live_check_action} if live_check_action is not None else {}),
-                   **({"final_alignment": final_alignment} if final_alignment is not None else {}))
+                   **({"final_alignment": final_alignment} if final_alignment is not None else {}),
+                   **({"image_from_px": image_from_px} if image_from_px is not None else {}))
     capture = manifest.cameras[0]
     camera = camera or task.camera
     size = tuple(model.resolution)
@@ -119,7 +121,7 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                 "max_advance": task.max_advance, "advance_after": task.advance_after,
                 "final_patience": task.final_patience, "live_check_px": task.live_check_px,
                 "live_check_action": task.live_check_action, "final_alignment": task.final_alignment,
-                "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
+                "image_from_px": task.image_from_px, "robot_options": list(task.robot_options), "reference_robot_options": list(task.reference_robot_options),
                 "scenarios": {}}
     pictures = {}
     rig = (manifest.robot.name, camera, len(manifest.cameras), capture.width, capture.height)

@@ -634,19 +634,34 @@ def test_the_last_reference_step_servos_on_the_image_when_the_task_says_so(finge
                             lambda *a, f=solve_on_image, m=module.__name__, **k: calls.append(m) or f(*a, **k))
     # every step but the last reads as reached at once; the last (final_px 0) is servoed on to the step limit
     task = str(write_task(tmp_path, advance_px=1e3, final_px=0.0, max_steps=12, interpolate=1))
-    for alignment in ("points", "image"):
+    # the image with a gate no reading passes (1e-6 px) is the points; one every reading passes is the image
+    for alignment, gate in (("points", 0.0), ("image", 0.0), ("image", 1e3), ("image", 1e-6)):
         calls.clear()
-        document, _ = control(run, task, dataset=dataset, final_alignment=alignment)
-        assert document["final_alignment"] == alignment
-        njf_trace = document["scenarios"]["clean"]["distance_to_goal"]
+        document, _ = control(run, task, dataset=dataset, final_alignment=alignment, image_from_px=gate)
+        assert (document["final_alignment"], document["image_from_px"]) == (alignment, gate)
+        clean = document["scenarios"]["clean"]
+        njf_trace = clean["distance_to_goal"]
         # three reference steps: the first two reached, the last never (final_px 0)
-        assert document["scenarios"]["clean"]["reference_steps_done"] == 2
+        assert clean["reference_steps_done"] == 2
         at_last = sum(t["reference_step"] == 2 for t in njf_trace[:-1])  # commands sent at the last step
         assert at_last > 0
-        if alignment == "points":
-            assert calls == []
+        if alignment == "points" or gate == 1e-6:
+            assert calls == [] and clean["image_steps"] == 0
         else:  # once per NJF command at the last step, and for the baseline's commands there too
-            assert calls.count("njf_model.control") == at_last and "njf_model.broyden" in calls
+            assert calls.count("njf_model.control") == at_last == clean["image_steps"]
+            assert "njf_model.broyden" in calls
+
+
+def test_the_image_step_takes_over_under_its_gate_and_hands_back_over_twice_it() -> None:
+    from njf_model.closed_loop import image_step_on
+
+    readings = [3.0, 0.9, 0.5, 0.29, 0.5, 0.59, 0.61, 0.4, 0.2]
+    on, states = False, []
+    for rms in readings:
+        on = image_step_on(on, rms, 0.3)
+        states.append(on)
+    assert states == [False, False, False, True, True, True, False, False, True]
+    assert image_step_on(False, 50.0, 0.0)  # no gate: the image throughout
 
 
 def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, tmp_path: Path) -> None:
@@ -676,9 +691,10 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
     good = Task.from_json(json.loads(write_task(tmp_path).read_text()))
     with pytest.raises(NjfError, match="final_patience=2.5 must be a whole number"):
         replace(good, final_patience=2.5)
-    for bad in (-1, True, "1"):
-        with pytest.raises(NjfError, match=f"live_check_px={bad!r} must be a distance"):
-            Task.from_json(json.loads(write_task(tmp_path, live_check_px=bad).read_text()))
+    for key in ("live_check_px", "image_from_px"):
+        for bad in (-1, True, "1"):
+            with pytest.raises(NjfError, match=f"{key}={bad!r} must be a distance"):
+                Task.from_json(json.loads(write_task(tmp_path, **{key: bad}).read_text()))
     with pytest.raises(NjfError, match="live_check_action='keep' must be one of drop, follow"):
         Task.from_json(json.loads(write_task(tmp_path, live_check_action="keep").read_text()))
     with pytest.raises(NjfError, match="final_alignment='pixels' must be one of points, image"):
@@ -866,7 +882,7 @@ def test_the_trackers_refinement_scales_are_taken_recorded_and_checked(finger_ru
 def test_the_command_line_sets_the_live_check_and_the_last_steps_alignment_over_the_tasks(finger_run, tmp_path: Path,
                                                                                        capsys) -> None:
     from njf_cli.control_commands import control_options
-    from njf_model.closed_loop import FINAL_ALIGNMENTS, LIVE_CHECK_ACTIONS
+    from njf_model.closed_loop import FINAL_ALIGNMENTS, LIVE_CHECK_ACTIONS, Task
 
     # the command line's choices (written out to keep its import light) are the loop's
     choices = {p.name: tuple(p.type.choices) for p in control_options(lambda: None).__click_params__
@@ -879,11 +895,15 @@ def test_the_command_line_sets_the_live_check_and_the_last_steps_alignment_over_
     document = json.loads(capsys.readouterr().out)  # the task's own: no check, the points
     assert (document["live_check_px"], document["live_check_action"], document["final_alignment"]) == (0, "drop",
                                                                                                         "points")
-    assert njf(*common, "--live-check-px", "0.5", "--live-check-action", "follow", "--final-alignment", "image") == 0
+    assert document["image_from_px"] == Task.image_from_px
+    assert njf(*common, "--live-check-px", "0.5", "--live-check-action", "follow", "--final-alignment", "image",
+               "--image-from-px", "0.4") == 0
     document = json.loads(capsys.readouterr().out)
     assert (document["live_check_px"], document["live_check_action"], document["final_alignment"]) == (0.5, "follow",
                                                                                                         "image")
+    assert document["image_from_px"] == 0.4
     assert njf(*common, "--final-alignment", "pixels") != 0
+    assert njf(*common, "--image-from-px", "-1") != 0
 
 
 def test_encoding_beside_the_tracker_sends_the_same_commands_as_one_after_the_other(finger_run, tmp_path: Path,
