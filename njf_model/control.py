@@ -243,7 +243,7 @@ class ImageTarget:
         weights = self.weights[ys, xs]
         counted = weights >= IMAGE_MIN_WEIGHT
         gradient = np.stack([grad_x[ys, xs], grad_y[ys, xs]], axis=-1)  # (N, window, 2)
-        A = np.einsum("pmc,pcn->pmn", gradient, self.scale * np.asarray(J, np.float64))
+        A = gradient @ (self.scale * np.asarray(J, np.float64))  # (N, window, n); einsum took ten times as long
         b = (live[ys, xs] - self.gray[ys, xs]).astype(np.float64)
         return A[counted], b[counted], weights[counted].astype(np.float64)
 
