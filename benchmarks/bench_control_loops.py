@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_tracker_tolerance import aggregate, controller_results, parse_params, summary  # noqa: E402
 from machine import machine  # noqa: E402
-from njf_model.closed_loop import (FINAL_ALIGNMENTS, LIVE_CHECK_ACTIONS, MASK_PYRAMID_LEVELS,  # noqa: E402
+from njf_model.closed_loop import (FINAL_ALIGNMENTS, LIVE_CHECK_ACTIONS,  # noqa: E402
                                    OVERLAP_ENCODE, SCENARIOS, TARGET_KINDS)
 from njf_model.control_eval import control  # noqa: E402
 
@@ -59,8 +59,8 @@ def main() -> None:
     parser.add_argument("--no-baseline", action="store_true", help="the NJF controller only")
     parser.add_argument("--tracking", default="lk", choices=("lk", "lk-plain"),
                         help="the loop's tracker, or Lucas-Kanade without its weighted refinement")
-    parser.add_argument("--refine-levels", type=int, default=MASK_PYRAMID_LEVELS,
-                        help="scales of the weighted refinement, coarse to fine [default: closed_loop's]")
+    parser.add_argument("--refine-levels", type=int,
+                        help="scales of the weighted refinement, coarse to fine [default: the task's, else closed_loop's]")
     parser.add_argument("--serial-encode", dest="overlap_encode", action="store_false", default=OVERLAP_ENCODE,
                         help="encode each frame after its points are located, not beside it")
     args = parser.parse_args()
@@ -81,7 +81,7 @@ def main() -> None:
     report = {"benchmark": "control_loops", "machine": machine(), "run": str(args.run),
               "checkpoint_step": document["checkpoint_step"], "task": args.task, "scenario": args.scenario,
               "seeds": seeds, "tracking": args.tracking,
-              "refine_levels": args.refine_levels, "overlap_encode": args.overlap_encode,
+              "refine_levels": document["refine_levels"], "overlap_encode": args.overlap_encode,
               "targets": document["targets"], "track_scale": args.track_scale,
               "max_advance": document["max_advance"], "live_check_px": document["live_check_px"],
               "live_check_action": document["live_check_action"], "final_alignment": document["final_alignment"],

@@ -56,9 +56,9 @@ def control_options(func):
                      help="lk: the loop's tracker (Lucas-Kanade refined on the pixels the run's field shows "
                           "as robot); lk-plain: Lucas-Kanade alone; oracle: the sim's true point positions "
                           "(measures the controller apart from the tracker; sim only, never a deployable setting)."),
-        click.option("--refine-levels", type=click.IntRange(min=1), default=1, show_default=True,
+        click.option("--refine-levels", type=click.IntRange(min=1),
                      help="Scales the tracker's weighted refinement runs over, coarse to fine (1: the tracking "
-                          "resolution only). 3 follows a link further than one window; measured in "
+                          "resolution only) [default: the task's, else 1]. 3 follows a link further than one window; measured in "
                           "docs/control-history.md (forty-fifth session)."),
         click.option("--live-check-px", type=click.FloatRange(min=0),
                      help="Judge each reference match against where the live video takes the point; a match "

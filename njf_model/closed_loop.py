@@ -124,6 +124,7 @@ class Task:
     image_from_px: float = 0.0
     points: int = 200
     track_scale: float | None = None  # tracking resolution / the run's (None: the caller's default)
+    refine_levels: int | None = None  # scales of the tracker's weighted refinement (None: MASK_PYRAMID_LEVELS)
     description: str = ""
     robot_options: tuple = ()      # robot options during the loop (a payload), see njf_data/sim/options.py
     reference_robot_options: tuple = ()  # ... while the reference is filmed (the nominal robot by default)
@@ -142,6 +143,10 @@ class Task:
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise NjfError(f"task {self.name}: {key}={value!r} must be a whole "
                                f"number of commands, 0 ({zero}) or more")
+        levels = self.refine_levels
+        if levels is not None and (not isinstance(levels, int) or isinstance(levels, bool) or levels < 1):
+            raise NjfError(f"task {self.name}: refine_levels={levels!r} must be a whole number of scales, "
+                           "1 (the tracking resolution only) or more")
         for key, zero in (("live_check_px", "no check"), ("image_from_px", "the image throughout the last step")):
             value = getattr(self, key)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
@@ -162,7 +167,7 @@ class Task:
             commands = np.insert(commands, np.arange(1, len(commands)), middles, axis=0)
         keys = {"name", "robot", "camera", "targets", "advance_px", "final_px", "max_steps", "max_advance",
                 "advance_after", "final_patience", "live_check_px", "live_check_action", "final_alignment",
-                "image_from_px", "points", "track_scale", "description"}
+                "image_from_px", "points", "track_scale", "refine_levels", "description"}
         as_tuples = {k: tuple(data[k]) for k in ("robot_options", "reference_robot_options", "objects") if k in data}
         return cls(commands=commands, **{k: v for k, v in data.items() if k in keys}, **as_tuples)
 

@@ -88,10 +88,9 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     ``max_advance``, ``live_check_px``, ``live_check_action``, ``final_alignment`` and ``image_from_px`` override the task's
     (closed_loop.Task).
     ``refine_levels``: the scales of the tracker's weighted refinement (closed_loop.locate; default
-    closed_loop.MASK_PYRAMID_LEVELS). ``overlap_encode``: NJF encodes each frame on a second thread
+    the task's, else closed_loop.MASK_PYRAMID_LEVELS). ``overlap_encode``: NJF encodes each frame on a second thread
     while its points are tracked (closed_loop.run_loop; the same commands, a shorter step)."""
-    refine_levels = MASK_PYRAMID_LEVELS if refine_levels is None else refine_levels
-    if refine_levels < 1:
+    if refine_levels is not None and refine_levels < 1:
         raise NjfError(f"refine_levels {refine_levels} must be at least 1 (1: the tracking resolution only)")
     if "njf" not in controllers:  # the metrics document is the NJF loop's, with the baseline beside it
         raise NjfError(f"controllers {tuple(controllers)!r} must include 'njf': the baseline is reported beside it")
@@ -105,7 +104,9 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
                    **({"live_check_px": live_check_px} if live_check_px is not None else {}),
                    **({"live_check_action": live_check_action} if live_check_action is not None else {}),
                    **({"final_alignment": final_alignment} if final_alignment is not None else {}),
-                   **({"image_from_px": image_from_px} if image_from_px is not None else {}))
+                   **({"image_from_px": image_from_px} if image_from_px is not None else {}),
+                   **({"refine_levels": refine_levels} if refine_levels is not None else {}))
+    refine_levels = task.refine_levels or MASK_PYRAMID_LEVELS
     capture = manifest.cameras[0]
     camera = camera or task.camera
     size = tuple(model.resolution)

@@ -652,6 +652,24 @@ def test_the_last_reference_step_servos_on_the_image_when_the_task_says_so(finge
             assert "njf_model.broyden" in calls
 
 
+def test_the_trackers_scales_are_the_tasks_unless_the_call_sets_them(finger_run, tmp_path: Path, monkeypatch) -> None:
+    import njf_model.closed_loop as closed_loop
+    from njf_model.control_eval import control
+
+    dataset, run = finger_run
+    levels_used = []
+    locate = closed_loop.locate
+    monkeypatch.setattr(closed_loop, "locate", lambda *a, levels=None, **k: levels_used.append(levels) or
+                        locate(*a, levels=levels, **k))
+    for in_task, in_call, expected in ((None, None, closed_loop.MASK_PYRAMID_LEVELS), (2, None, 2), (2, 1, 1)):
+        levels_used.clear()
+        task = write_task(tmp_path, name=f"levels{in_task}{in_call}", max_steps=2,
+                          **({"refine_levels": in_task} if in_task else {}))
+        document, _ = control(run, str(task), dataset=dataset, controllers=("njf",), refine_levels=in_call)
+        assert document["refine_levels"] == expected
+        assert levels_used and set(levels_used) == {expected}
+
+
 def test_the_image_step_takes_over_under_its_gate_and_hands_back_over_twice_it() -> None:
     from njf_model.closed_loop import image_step_on
 
@@ -691,6 +709,9 @@ def test_advance_after_moves_on_from_a_step_held_that_many_commands(finger_run, 
     good = Task.from_json(json.loads(write_task(tmp_path).read_text()))
     with pytest.raises(NjfError, match="final_patience=2.5 must be a whole number"):
         replace(good, final_patience=2.5)
+    for bad in (0, 1.5, True):
+        with pytest.raises(NjfError, match=f"refine_levels={bad!r} must be a whole number of scales"):
+            Task.from_json(json.loads(write_task(tmp_path, refine_levels=bad).read_text()))
     for key in ("live_check_px", "image_from_px"):
         for bad in (-1, True, "1"):
             with pytest.raises(NjfError, match=f"{key}={bad!r} must be a distance"):
