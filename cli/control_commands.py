@@ -68,9 +68,9 @@ def control_options(func):
                           "[default: the task's]."),
         click.option("--final-alignment", type=click.Choice(["points", "image"]),
                      help="What the last reference step servos on: the tracked points, or the live image's "
-                          "difference from the last reference frame [default: the task's]. With a run whose "
-                          "Jacobian sees the command, image with --live-check-px 1 --live-check-action follow "
-                          "--refine-levels 3 is what met 3 mm on poppy (docs/control.md)."),
+                          "difference from the last reference frame [default: the task's; poppy's tasks: image, "
+                          "with --image-from-px 0.3 --live-check-px 1 --live-check-action follow --refine-levels 3, "
+                          "docs/control.md]."),
         click.option("--image-from-px", type=click.FloatRange(min=0),
                      help="With --final-alignment image: the image step takes over once the points' RMS is "
                           "under this many px, and hands back over twice it (0: at once) [default: the task's]."),
