@@ -976,14 +976,16 @@ def test_an_unknown_task_is_one_clear_error(finger_run, capsys) -> None:
 def test_the_command_line_defaults_are_the_controllers(command) -> None:
     # The CLI spells its defaults out (it imports torch only when it runs); they must not drift
     # from ControlParams, which the Python API and the demo use.
+    import click
     from njf_cli.main import cli
 
-    from njf_model.closed_loop import MASK_PYRAMID_LEVELS, OVERLAP_ENCODE
+    from njf_model.closed_loop import OVERLAP_ENCODE
 
     defaults = {p.name: p.default for p in cli.commands[command].params}
     params = ControlParams()
     for name in ("damping", "max_step", "min_points", "robust_px", "correction"):
         assert defaults[name] == getattr(params, name), name
     assert defaults["always_correct"] == (not params.gate_correction)
-    assert defaults["refine_levels"] == MASK_PYRAMID_LEVELS
+    # no default of its own: the task's refine_levels decides, else MASK_PYRAMID_LEVELS (tested above)
+    assert defaults["refine_levels"] in (None, getattr(click.core, "UNSET", None))
     assert defaults["overlap_encode"] == OVERLAP_ENCODE
