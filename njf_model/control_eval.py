@@ -99,13 +99,11 @@ def control(run, task_name: str, *, dataset=None, camera=None, scenarios=("clean
     dataset_root = Path(dataset or model.meta["dataset"])
     manifest = Dataset.open(dataset_root).manifest
     task = load_task(task_name, manifest.robot.name)
+    # the task's own setting wherever the call passes None (max_steps and targets: wherever it passes nothing)
+    overrides = dict(max_advance=max_advance, live_check_px=live_check_px, live_check_action=live_check_action,
+                     final_alignment=final_alignment, image_from_px=image_from_px, refine_levels=refine_levels)
     task = replace(task, **({"max_steps": max_steps} if max_steps else {}), **({"targets": targets} if targets else {}),
-                   **({"max_advance": max_advance} if max_advance is not None else {}),
-                   **({"live_check_px": live_check_px} if live_check_px is not None else {}),
-                   **({"live_check_action": live_check_action} if live_check_action is not None else {}),
-                   **({"final_alignment": final_alignment} if final_alignment is not None else {}),
-                   **({"image_from_px": image_from_px} if image_from_px is not None else {}),
-                   **({"refine_levels": refine_levels} if refine_levels is not None else {}))
+                   **{name: value for name, value in overrides.items() if value is not None})
     refine_levels = task.refine_levels or MASK_PYRAMID_LEVELS
     capture = manifest.cameras[0]
     camera = camera or task.camera
