@@ -35,6 +35,7 @@ class ModelConfig:
     input_crop: bool = True  # the encoder sees the input image cropped to the robot box's projection (njf_model/crop.py)
     crop_scale: int = 1  # the crop's size in multiples of the training resolution: 2 gives the encoder 4x the pixels
     command_input: bool = False  # the surface Jacobian also sees the command the input image was taken at (field.py)
+    command_geometry: bool = False  # the density and colour MLP sees that command too (field.py)
 
 
 @dataclass

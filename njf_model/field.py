@@ -24,6 +24,11 @@ command u the input image was taken at, the one thing besides the image that a c
 knows: it sent it. Where the image shows a joint too faintly to place it (poppy's wrist is a few
 pixels at 128x96), the command says where that joint was sent. Such a run needs the command at
 every encode (training takes the shards', control the one it last sent).
+
+``command_geometry`` (off by default) gives the same command to the density and colour MLP, as a
+term in its first layer. The geometry's largest errors are on the distal links, whose pose one
+128x96 view shows only faintly (docs/benchmarks.md, "Depth by robot link"); for a robot whose pose
+its command sets, the command says where they were sent. It starts at zero, as the model without it.
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class FieldConfig:
     input_crop: bool = _ARCHITECTURE.input_crop  # encode the input image cropped to the robot box's projection
     crop_scale: int = _ARCHITECTURE.crop_scale  # input_size is the training resolution times this
     command_input: bool = _ARCHITECTURE.command_input  # the surface Jacobian also sees the input's command
+    command_geometry: bool = _ARCHITECTURE.command_geometry  # the density and colour MLP sees it too
     box_low_m: tuple[float, float, float] | None = None  # the robot box (world) the crop frames
     box_high_m: tuple[float, float, float] | None = None
     input_size: tuple[int, int] | None = None  # (width, height) the encoder sees (the training resolution);
@@ -99,6 +105,7 @@ class Encoding:
     image_size: tuple[int, int]  # (width, height) of the input image
     crop_grid: Tensor | None = None  # (B, H, W, 2) where the crop's pixels lie in the input image; None: not cropped
     command_features: Tensor | None = None  # (B, G) the command's term in the surface Jacobian's first layer
+    geometry_command: Tensor | None = None  # (B, width) the command's term in the density MLP's first layer
 
 
 @dataclass
@@ -135,6 +142,9 @@ class NeuralJacobianField(nn.Module):
             self.feature_skip = nn.Conv2d(config.feature_dim, config.width, 1, bias=False)
         self.trunk = nn.ModuleList([nn.Linear(config.width, config.width) for _ in range(config.layers - 1)])
         self.density_head = nn.Linear(config.width, 1)
+        if config.command_geometry:
+            self.command_geometry = nn.Linear(config.n_commands, config.width, bias=False)
+            nn.init.zeros_(self.command_geometry.weight)  # start as the model that does not see the command
         self.rgb_head = nn.Linear(config.width, 3)
         # The depth prior: the encoder also estimates each pixel's depth, supervised directly by the
         # input view's measured depth in training (every pixel of every encoded image, not only the
@@ -166,13 +176,17 @@ class NeuralJacobianField(nn.Module):
     def encode(self, images: UInt8[Tensor, "B H W 3"], K: Float[Tensor, "B 3 3"],
                world_from_camera: Float[Tensor, "B 4 4"], command: Tensor | None = None) -> Encoding:
         """Encode input images; ``command`` (B, n), the normalised command each was taken at, is
-        needed by a field with ``command_input`` and ignored by one without."""
-        command_features = None
-        if self.config.command_input:
+        needed by a field with ``command_input`` or ``command_geometry`` and ignored by one without."""
+        command_features = geometry_command = None
+        if self.config.command_input or self.config.command_geometry:
             if command is None:
-                raise ValueError("this run's Jacobian sees the command its input image was taken at "
-                                 "(model.command_input): give the command with the image")
-            command_features = self.jacobian_network.command_input(command.to(torch.float32))
+                raise ValueError("this run's field sees the command its input image was taken at "
+                                 "(model.command_input or model.command_geometry): give the command with the image")
+            command = command.to(torch.float32)
+            if self.config.command_input:
+                command_features = self.jacobian_network.command_input(command)
+            if self.config.command_geometry:
+                geometry_command = self.command_geometry(command)
         crop_grid = None
         if self.config.input_crop and self.config.box_low_m is not None:
             size = tuple(self.config.input_size) if self.config.input_size else None
@@ -211,7 +225,7 @@ class NeuralJacobianField(nn.Module):
         depth = volume[:, -1:] if c.depth_prior else None
         jacobian_features = maps(jacobian_features) if jacobian_features is not None else None
         return Encoding(volume, depth, jacobian_features, K, world_from_camera, (images.shape[2], images.shape[1]),
-                        crop_grid, command_features)
+                        crop_grid, command_features, geometry_command)
 
     def bind(self, encoding: Encoding) -> "EncodedField":
         """The field of one encoded image, as the renderer's query: ``query(points)``, ``query.jacobian(points)``."""
@@ -278,6 +292,8 @@ class NeuralJacobianField(nn.Module):
         first = first + groups[0]
         if c.depth_prior:
             first = first + self.offset_input(self._offset_encoding(camera_points, groups[-1]))
+        if encoding.geometry_command is not None:
+            first = first + encoding.geometry_command[:, None, :]
         h = F.relu(first)
         skip_at = len(self.trunk) // 2
         for i, layer in enumerate(self.trunk):

@@ -92,8 +92,9 @@ class TrainedModel:
 
     @property
     def needs_command(self) -> bool:
-        """Whether the run's Jacobian sees the command its input image was taken at (``model.command_input``)."""
-        return bool(self.field.config.command_input)
+        """Whether the run's field sees the command its input image was taken at (``model.command_input``
+        or ``model.command_geometry``)."""
+        return bool(self.field.config.command_input or self.field.config.command_geometry)
 
     @torch.no_grad()
     def encode(self, image, K, world_from_camera, command=None) -> Encoding:
@@ -111,8 +112,8 @@ class TrainedModel:
             K = scaled_intrinsics(K, size[0] / self.resolution[0])
         if self.needs_command:
             if command is None:
-                raise NjfError("this run's Jacobian sees the command its input image was taken at "
-                               "(model.command_input): pass the command with the image")
+                raise NjfError("this run's field sees the command its input image was taken at "
+                               "(model.command_input or model.command_geometry): pass the command with the image")
             command = _tensor(command).reshape(1, -1)
             if command.shape[1] != len(self.command_names):
                 raise NjfError(f"the command has {command.shape[1]} channels, the run takes {len(self.command_names)}")

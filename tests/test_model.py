@@ -717,6 +717,25 @@ def test_a_run_whose_jacobian_sees_the_command_needs_it_and_answers_to_it(shards
     assert "keep model.jacobian='surface'" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
+def test_a_run_whose_geometry_sees_the_command_needs_it_and_renders_by_it(shards: Path, tmp_path: Path) -> None:
+    run = tmp_path / "geometry"
+    assert njf("train", shards, "--out", run, "--steps", "6", *TINY, "--set", "model.command_geometry=true",
+               "--set", "learning_rate=0.02", "--quiet") == 0
+    model = TrainedModel.load(run)
+    assert model.needs_command
+    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
+    image, K, pose = model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0]
+    with pytest.raises(NjfError, match="pass the command"):
+        model.encode(image, K, pose)
+    points = torch.tensor([[0.0, 0.0, 0.05], [0.01, 0.02, 0.08]])
+    one, other = (model.query(model.encode(image, K, pose, u), points) for u in (sample.command, [0.9, -0.9]))
+    assert not torch.allclose(one.density, other.density) and not torch.allclose(one.rgb, other.rgb)
+    # the Jacobian is the image's alone unless model.command_input is also set
+    at_sent, elsewhere = (model.field.query_jacobian(model.encode(image, K, pose, u), points[None])
+                          for u in (sample.command, [0.9, -0.9]))
+    assert torch.equal(at_sent, elsewhere)
+
+
 def _first_test_sample(shards: Path) -> tuple[str, int]:
     entry = next(s for s in ShardIndex.open(Path(shards) / "shards").index["samples"]
                  if s["episode"] in ShardIndex.open(Path(shards) / "shards").index["split"]["test"])
