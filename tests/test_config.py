@@ -93,3 +93,11 @@ def test_the_shipped_accuracy_recipe_is_the_documented_command_line() -> None:
                     "threads=2"]
     assert load_config(recipe) == load_config(None, command_line)
     assert load_config(recipe) != TrainConfig()
+
+
+def test_the_shipped_command_recipe_is_the_documented_command_line() -> None:
+    recipe = Path(__file__).parent.parent / "examples" / "train-poppy-command.yaml"
+    command_line = ["steps=10000", "background_probability=0", "patch_probability=0", "input_view_fraction=0.75",
+                    "sample_box_quantile=0.001", "threads=2", "model.command_input=true",
+                    "model.command_geometry=true"]
+    assert load_config(recipe) == load_config(None, command_line)
