@@ -694,15 +694,8 @@ def test_a_sample_box_quantile_widens_the_rays_box_and_leaves_the_crop_box(shard
 
 def test_a_run_whose_jacobian_sees_the_command_needs_it_and_answers_to_it(shards: Path, tmp_path: Path,
                                                                           capsys) -> None:
-    run = tmp_path / "command"
-    assert njf("train", shards, "--out", run, "--steps", "6", *TINY, "--set", "model.command_input=true",
-               "--set", "learning_rate=0.02", "--quiet") == 0
-    model = TrainedModel.load(run)
-    assert model.needs_command
-    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
-    image, K, pose = model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0]
-    with pytest.raises(NjfError, match="pass the command"):
-        model.encode(image, K, pose)
+    model, sample, (image, K, pose) = _trained_to_need_the_command(shards, tmp_path / "command",
+                                                                   "model.command_input")
     points = torch.tensor([[0.0, 0.0, 0.05], [0.01, 0.02, 0.08]])
     at_sent = model.field.query_jacobian(model.encode(image, K, pose, sample.command), points[None])
     elsewhere = model.field.query_jacobian(model.encode(image, K, pose, -np.asarray(sample.command) + 0.5),
@@ -718,15 +711,8 @@ def test_a_run_whose_jacobian_sees_the_command_needs_it_and_answers_to_it(shards
 
 
 def test_a_run_whose_geometry_sees_the_command_needs_it_and_renders_by_it(shards: Path, tmp_path: Path) -> None:
-    run = tmp_path / "geometry"
-    assert njf("train", shards, "--out", run, "--steps", "6", *TINY, "--set", "model.command_geometry=true",
-               "--set", "learning_rate=0.02", "--quiet") == 0
-    model = TrainedModel.load(run)
-    assert model.needs_command
-    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
-    image, K, pose = model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0]
-    with pytest.raises(NjfError, match="pass the command"):
-        model.encode(image, K, pose)
+    model, sample, (image, K, pose) = _trained_to_need_the_command(shards, tmp_path / "geometry",
+                                                                   "model.command_geometry")
     points = torch.tensor([[0.0, 0.0, 0.05], [0.01, 0.02, 0.08]])
     one, other = (model.query(model.encode(image, K, pose, u), points) for u in (sample.command, [0.9, -0.9]))
     assert not torch.allclose(one.density, other.density) and not torch.allclose(one.rgb, other.rgb)
@@ -734,6 +720,20 @@ def test_a_run_whose_geometry_sees_the_command_needs_it_and_renders_by_it(shards
     at_sent, elsewhere = (model.field.query_jacobian(model.encode(image, K, pose, u), points[None])
                           for u in (sample.command, [0.9, -0.9]))
     assert torch.equal(at_sent, elsewhere)
+
+
+def _trained_to_need_the_command(shards: Path, run: Path, flag: str):
+    """A tiny run trained with ``flag`` (a model setting that feeds the field the command), checked to
+    refuse an encode without the command; (model, a held-out sample, its first view's image, K, pose)."""
+    assert njf("train", shards, "--out", run, "--steps", "6", *TINY, "--set", f"{flag}=true",
+               "--set", "learning_rate=0.02", "--quiet") == 0
+    model = TrainedModel.load(run)
+    assert model.needs_command
+    sample = ShardIndex.open(Path(shards) / "shards").read(*_first_test_sample(shards))
+    view = model.input_image(sample, 0), sample.K[0], sample.world_from_camera[0]
+    with pytest.raises(NjfError, match="pass the command"):
+        model.encode(*view)
+    return model, sample, view
 
 
 def _first_test_sample(shards: Path) -> tuple[str, int]:
